@@ -1,0 +1,5 @@
+"""Navigation core: world model, the paper's planners, an exact planner, tracking.
+
+May import: numpy, shapely, matplotlib (only in ``nav.plot``), the standard library.
+Must not import FastAPI, pydantic, zenoh, ``hal`` or ``service``.
+"""

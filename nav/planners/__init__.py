@@ -1,0 +1,5 @@
+"""Planners: the paper's turning point and free segments strategies and an exact planner.
+
+One file per algorithm; all implement :class:`nav.planners.base.Planner`. Use
+:func:`nav.planning.plan` to run one by name with validation.
+"""

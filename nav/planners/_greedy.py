@@ -1,0 +1,119 @@
+"""The loop the paper's two strategies share (sections 3.1 and 3.2, ALGORITHMS.md).
+
+From the current point P (the start, then the point where the path leaves the last dangerous
+circle): if the robot's disk can sweep the segment P -> G, stop. Otherwise take the first
+obstacle the segment hits, the *group* to go around (the obstacle itself for the turning point
+algorithm; its block of obstacles joined by dangerous free segments for the free segments
+algorithm), the group's two endpoints seen from P, and as turning point E the endpoint that
+minimises |PE| + |EG|. A dangerous circle of radius R_D = R_r + delta is fixed at E, passed on
+the side away from the group, and the path follows the tangents. The finished chain of tangents
+is returned as exact lines and arcs; :func:`nav.planning.plan` validates it against every
+obstacle (the paper's Fig. 9 shows why that is needed).
+
+Reading choices (documented in docs/algorithms.md):
+- a group's endpoints are vertices of its convex hull; a circle contributes points of its
+  boundary spaced so that the hull strays at most delta/2 inside it (exact tangents are what
+  these points tend to). Seen from P, the endpoint bearings are those of the tangents to the
+  dangerous circles, so the straight leg to the chosen circle keeps R_D from the endpoint.
+- when the segment from the point where the path leaves a dangerous circle still hits the same
+  group, the next turning point is the next hull vertex on the same side (the path wraps the
+  group in small turns, each with its dangerous circle, as the paper's Fig. 12 shows five of
+  them); the side chosen for a group is kept, so the path never oscillates around it.
+- "free" uses the robot radius plus half the margin, so that a tangent grazing the group just
+  wrapped (closer than the margin, by the hull's stray) does not trigger a new turning point.
+- the loop stops after a bounded number of turning points with ``NoPath("no_progress")``.
+Units: mm.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np  # noqa: F401  (hull arrays)
+
+from nav.errors import NoPath
+from nav.geometry import OrientedCircle, dist, exit_point, first_hit, group_hull, silhouette, taut_chain
+from nav.planners.base import DangerCircle, FreeSegment, Planner, RawPlan
+
+Point = tuple[float, float]
+
+
+class GreedyTangentPlanner(Planner):
+    """Base of the turning point and free segments planners; subclasses choose the group."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._hulls: dict[tuple[int, ...], np.ndarray] = self.world.cache.setdefault(
+            ("greedy_hulls", max(0.5 * self.margin_mm, 0.5)), {}
+        )
+
+    def group_of(self, index: int) -> tuple[int, ...]:
+        """Obstacle indices to go around when the segment hits obstacle ``index``."""
+        return (index,)
+
+    def annotate(self, start: Point, goal: Point) -> tuple[FreeSegment, ...]:
+        return ()
+
+    def hull(self, group: tuple[int, ...]) -> np.ndarray:
+        h = self._hulls.get(group)
+        if h is None:
+            h = group_hull([self.world.obstacles[i] for i in group], max(0.5 * self.margin_mm, 0.5))
+            self._hulls[group] = h
+        return h
+
+    def compute(self, start: Point, goal: Point) -> RawPlan:
+        world = self.world
+        R_D = self.danger_radius
+        hit_radius = self.robot.radius_mm + 0.5 * self.margin_mm
+        circles: list[OrientedCircle] = []
+        sides: dict[tuple[int, ...], int] = {}
+        last: tuple[tuple[int, ...], int] | None = None  # (group, hull vertex index) of the last circle
+        max_iter = 16 + 8 * len(world.obstacles) + sum(len(h) for h in self._hulls.values())
+        it = 0
+        while True:
+            it += 1
+            if it > max_iter + sum(len(h) for h in self._hulls.values()):
+                raise NoPath(f"no free line of sight to the goal after {len(circles)} turning points",
+                             reason="no_progress")
+            p = exit_point(circles[-1] if circles else None, start, goal)
+            if p is None:
+                raise NoPath("the goal lies inside a dangerous circle", reason="no_tangent")
+            hit = first_hit(world, p, goal, hit_radius)
+            if hit is None:
+                break
+            group = self.group_of(hit)
+            hull = self.hull(group)
+            if last is not None and last[0] == group:
+                # keep wrapping the same group: next hull vertex on the chosen side
+                sigma = sides[group]
+                k = (last[1] + sigma) % len(hull)
+            else:
+                sil = silhouette(hull, p, R_D)
+                if sil is None:
+                    raise NoPath(
+                        f"obstacle {world.obstacles[hit].id!r} (with its block) surrounds the robot's position",
+                        reason="no_progress",
+                    )
+                # the group lies left of the ray p -> lowest-bearing endpoint: pass it counter-clockwise
+                options = {+1: sil[0], -1: sil[1]}
+                sigma = sides.get(group)
+                if sigma is None:
+                    sigma = min(options, key=lambda sg: dist(p, options[sg][1]) + dist(options[sg][1], goal))
+                    sides[group] = sigma
+                k = options[sigma][0]
+            e = (float(hull[k, 0]), float(hull[k, 1]))
+            if circles and dist(circles[-1].center, e) < 1e-6:
+                raise NoPath(f"no progress around obstacle {world.obstacles[hit].id!r}", reason="no_progress")
+            circles.append(OrientedCircle(e, R_D, sigma))
+            last = (group, k)
+        built = taut_chain(start, circles, goal)
+        if built is None:
+            raise NoPath("a tangent to a dangerous circle does not exist (start or goal too close)",
+                         reason="no_tangent")
+        segs, circles = built
+        return RawPlan(
+            segments=tuple(segs),
+            turning_points=tuple(c.center for c in circles),
+            danger_circles=tuple(DangerCircle(c.center, c.radius) for c in circles),
+            free_segments=self.annotate(start, goal),
+        )

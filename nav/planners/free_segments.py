@@ -1,0 +1,92 @@
+"""The free segments algorithm, paper section 3.2 (Figs. 4-5, equations (2) and (3)).
+
+A free segment joins the facing endpoints of two obstacles successive in bearing seen from the
+robot; its width S_P is the gap between the two obstacles. It is *safe* when S_P >= D_r (the
+robot's diameter) and *dangerous* otherwise. The robot never passes a dangerous free segment:
+obstacles joined by dangerous gaps form one block, and the turning points are the block's
+endpoints. Among them the one minimising |PE| + |EG| is chosen, a dangerous circle of radius
+R_D = R_r + delta is fixed there and the path follows its tangents, as in the turning point
+algorithm (:mod:`nav.planners._greedy`).
+
+Reading choices: S_P is the true distance between the two obstacles (for circles: centre
+distance minus both radii), which equation (2)'s endpoint distance bounds from above; blocks are
+the connected groups of obstacles closer than D_r to each other (any pair, not only pairs
+successive in bearing, so a block hidden behind another obstacle is still one block). Units: mm.
+"""
+
+from __future__ import annotations
+
+import math
+
+from nav.geometry import representative_point, silhouette
+from nav.planners._greedy import GreedyTangentPlanner
+from nav.planners.base import FreeSegment
+
+Point = tuple[float, float]
+
+
+class FreeSegmentsPlanner(GreedyTangentPlanner):
+    name = "free_segments"
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._blocks: dict[int, tuple[int, ...]] | None = self.world.cache.get(("blocks", self.robot.diameter_mm))
+
+    def gap(self, i: int, j: int) -> float:
+        """S_P between obstacles i and j (mm)."""
+        return self.world.obstacle_distance(i, self.world.geoms[j]) - (
+            self.world.obstacles[j].radius if self.world.obstacles[j].kind == "circle" else 0.0
+        )
+
+    def blocks(self) -> dict[int, tuple[int, ...]]:
+        """Obstacle index -> its block (indices joined by dangerous gaps S_P < D_r)."""
+        if self._blocks is None:
+            w = self.world
+            n = len(w.obstacles)
+            parent = list(range(n))
+
+            def find(a: int) -> int:
+                while parent[a] != a:
+                    parent[a] = parent[parent[a]]
+                    a = parent[a]
+                return a
+
+            D_r = self.robot.diameter_mm
+            for i in range(n):
+                for j in w.candidates(w.geoms[i], D_r + (w.obstacles[i].radius if w.obstacles[i].kind == "circle" else 0.0)):
+                    j = int(j)
+                    if j > i and self.gap(i, j) < D_r:
+                        parent[find(i)] = find(j)
+            groups: dict[int, list[int]] = {}
+            for i in range(n):
+                groups.setdefault(find(i), []).append(i)
+            self._blocks = {i: tuple(groups[find(i)]) for i in range(n)}
+            self.world.cache[("blocks", self.robot.diameter_mm)] = self._blocks
+        return self._blocks
+
+    def group_of(self, index: int) -> tuple[int, ...]:
+        return self.blocks()[index]
+
+    def annotate(self, start: Point, goal: Point) -> tuple[FreeSegment, ...]:
+        """The free segments seen from the start: between obstacles successive in bearing
+        (relative to the direction of the goal), with their widths and safe flags."""
+        w = self.world
+        ref = math.atan2(goal[1] - start[1], goal[0] - start[0])
+        order = []
+        for i, ob in enumerate(w.obstacles):
+            sil = silhouette(self.hull((i,)), start)
+            if sil is None:
+                continue
+            c = representative_point(ob)
+            b = (math.atan2(c[1] - start[1], c[0] - start[0]) - ref + math.pi) % (2 * math.pi) - math.pi
+            if abs(b) < math.pi / 2:  # ahead of the robot
+                order.append((b, i, sil))
+        order.sort()
+        out = []
+        D_r = self.robot.diameter_mm
+        for (b1, i, sil1), (b2, j, sil2) in zip(order, order[1:]):
+            a = sil1[1][1]  # i's endpoint of larger bearing
+            bpt = sil2[0][1]  # j's endpoint of smaller bearing
+            width = max(self.gap(i, j), 0.0)
+            out.append(FreeSegment(a, bpt, round(width, 3), width >= D_r, (w.obstacles[i].id, w.obstacles[j].id)))
+        return tuple(out)

@@ -1,0 +1,266 @@
+"""The world model: maps of circle and polygon obstacles with optional bounds.
+
+The Map document is CONTRACT.md's ("Map document"). :func:`Map.from_dict` validates it and
+raises :class:`MapError` with a message that names the offending obstacle. Geometry is held both
+as plain numbers (for the planners' analytic tangents) and as shapely 2 geometries indexed by an
+STRtree (for distance and intersection queries on large maps). Units: mm.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, Point as ShapelyPoint, Polygon as ShapelyPolygon
+from shapely.strtree import STRtree
+
+Point = tuple[float, float]
+
+
+class MapError(ValueError):
+    """An unusable Map document; the message names the field or obstacle."""
+
+
+@dataclass(frozen=True, slots=True)
+class MapLimits:
+    """Size limits for maps accepted from users (documented in README / docs/limits)."""
+
+    max_obstacles: int = 5000
+    max_points_per_polygon: int = 1000
+    max_total_points: int = 100_000
+    max_abs_coordinate_mm: float = 1e7
+
+
+@dataclass(frozen=True, slots=True)
+class Bounds:
+    xmin: float
+    ymin: float
+    xmax: float
+    ymax: float
+
+    def contains_disk(self, p: Point, radius: float) -> bool:
+        return (
+            self.xmin + radius <= p[0] <= self.xmax - radius and self.ymin + radius <= p[1] <= self.ymax - radius
+        )
+
+    def to_dict(self) -> dict:
+        return {"xmin": self.xmin, "ymin": self.ymin, "xmax": self.xmax, "ymax": self.ymax}
+
+
+@dataclass(frozen=True, slots=True)
+class CircleObstacle:
+    id: str
+    center: Point
+    radius: float
+
+    kind = "circle"
+
+    def to_dict(self) -> dict:
+        return {"id": self.id, "kind": "circle", "center": [self.center[0], self.center[1]], "radius": self.radius}
+
+
+@dataclass(frozen=True, slots=True)
+class PolygonObstacle:
+    """A simple polygon (non-convex allowed), points as given (any orientation)."""
+
+    id: str
+    points: tuple[Point, ...]
+
+    kind = "polygon"
+
+    def to_dict(self) -> dict:
+        return {"id": self.id, "kind": "polygon", "points": [[p[0], p[1]] for p in self.points]}
+
+
+Obstacle = CircleObstacle | PolygonObstacle
+
+
+def _num(value: Any, where: str, limits: MapLimits) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise MapError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise MapError(f"{where}: must be finite, got {value!r}")
+    if abs(v) > limits.max_abs_coordinate_mm:
+        raise MapError(f"{where}: {v} is beyond the limit of +-{limits.max_abs_coordinate_mm:g} mm")
+    return v
+
+
+def _point(value: Any, where: str, limits: MapLimits) -> Point:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise MapError(f"{where}: expected a point [x, y], got {value!r}")
+    return (_num(value[0], f"{where}[0]", limits), _num(value[1], f"{where}[1]", limits))
+
+
+@dataclass(frozen=True)
+class Map:
+    """A validated map. Build with :meth:`from_dict` or :meth:`build`."""
+
+    name: str
+    obstacles: tuple[Obstacle, ...]
+    bounds: Bounds | None = None
+    # derived, filled by __post_init__
+    geoms: tuple = field(default=(), compare=False, repr=False)
+    tree: Any = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        geoms = []
+        for ob in self.obstacles:
+            if isinstance(ob, CircleObstacle):
+                # Kept as the centre point: distance(g, circle) = distance(g, centre) - radius.
+                geoms.append(ShapelyPoint(ob.center))
+            else:
+                geoms.append(ShapelyPolygon(ob.points))
+        object.__setattr__(self, "geoms", tuple(geoms))
+        object.__setattr__(self, "tree", STRtree(geoms) if geoms else None)
+        radii = np.array([ob.radius if isinstance(ob, CircleObstacle) else 0.0 for ob in self.obstacles])
+        object.__setattr__(self, "_radii", radii)
+        # per-map memo for planners' preprocessing (hulls, blocks, tangent graphs); the map is
+        # immutable, so entries never go stale
+        object.__setattr__(self, "cache", {})
+
+    # -- construction -------------------------------------------------------------------
+    @classmethod
+    def build(cls, obstacles: Iterable[Obstacle], bounds: Bounds | None = None, name: str = "map") -> "Map":
+        return cls(name=name, obstacles=tuple(obstacles), bounds=bounds)
+
+    @classmethod
+    def from_dict(cls, doc: Any, limits: MapLimits = MapLimits()) -> "Map":
+        """Validate a Map document; raise :class:`MapError` naming what is wrong."""
+        if not isinstance(doc, dict):
+            raise MapError(f"map: expected a JSON object, got {type(doc).__name__}")
+        name = doc.get("name", "map")
+        if not isinstance(name, str):
+            raise MapError("map.name: expected a string")
+        bounds = None
+        if doc.get("bounds") is not None:
+            b = doc["bounds"]
+            if not isinstance(b, dict):
+                raise MapError("map.bounds: expected an object {xmin, ymin, xmax, ymax}")
+            try:
+                vals = {k: _num(b[k], f"map.bounds.{k}", limits) for k in ("xmin", "ymin", "xmax", "ymax")}
+            except KeyError as e:
+                raise MapError(f"map.bounds: missing {e.args[0]}") from None
+            if not (vals["xmin"] < vals["xmax"] and vals["ymin"] < vals["ymax"]):
+                raise MapError("map.bounds: need xmin < xmax and ymin < ymax")
+            bounds = Bounds(**vals)
+        raw = doc.get("obstacles", [])
+        if not isinstance(raw, list):
+            raise MapError("map.obstacles: expected a list")
+        if len(raw) > limits.max_obstacles:
+            raise MapError(f"map.obstacles: {len(raw)} obstacles, the limit is {limits.max_obstacles}")
+        obstacles: list[Obstacle] = []
+        seen: set[str] = set()
+        total_points = 0
+        for i, o in enumerate(raw):
+            if not isinstance(o, dict):
+                raise MapError(f"obstacle #{i}: expected an object")
+            oid = o.get("id", str(i))
+            if not isinstance(oid, (str, int)) or isinstance(oid, bool):
+                raise MapError(f"obstacle #{i}: id must be a string")
+            oid = str(oid)
+            where = f"obstacle {oid!r}"
+            if oid in seen:
+                raise MapError(f"{where}: duplicate id")
+            seen.add(oid)
+            kind = o.get("kind")
+            if kind == "circle":
+                if "center" not in o or "radius" not in o:
+                    raise MapError(f"{where}: a circle needs 'center' and 'radius'")
+                c = _point(o["center"], f"{where}.center", limits)
+                r = _num(o["radius"], f"{where}.radius", limits)
+                if r <= 0:
+                    raise MapError(f"{where}.radius: must be > 0, got {r:g}")
+                obstacles.append(CircleObstacle(oid, c, r))
+            elif kind == "polygon":
+                pts_raw = o.get("points")
+                if not isinstance(pts_raw, list):
+                    raise MapError(f"{where}: a polygon needs 'points', a list of [x, y]")
+                if len(pts_raw) > limits.max_points_per_polygon:
+                    raise MapError(
+                        f"{where}: {len(pts_raw)} points, the limit is {limits.max_points_per_polygon}"
+                    )
+                pts = [_point(p, f"{where}.points[{j}]", limits) for j, p in enumerate(pts_raw)]
+                if len(pts) >= 2 and pts[0] == pts[-1]:
+                    pts = pts[:-1]  # closed ring given: drop the repeated point
+                if len(pts) < 3:
+                    raise MapError(f"{where}: a polygon needs at least 3 distinct points, got {len(pts)}")
+                poly = ShapelyPolygon(pts)
+                if not poly.is_valid or poly.area <= 0:
+                    reason = shapely.is_valid_reason(poly)
+                    raise MapError(f"{where}: not a simple polygon ({reason})")
+                total_points += len(pts)
+                obstacles.append(PolygonObstacle(oid, tuple(pts)))
+            else:
+                raise MapError(f"{where}: unknown kind {kind!r} (expected 'circle' or 'polygon')")
+        if total_points > limits.max_total_points:
+            raise MapError(f"map: {total_points} polygon points, the limit is {limits.max_total_points}")
+        return cls(name=name, obstacles=tuple(obstacles), bounds=bounds)
+
+    def to_dict(self) -> dict:
+        d: dict = {"name": self.name, "obstacles": [o.to_dict() for o in self.obstacles]}
+        if self.bounds is not None:
+            d["bounds"] = self.bounds.to_dict()
+        return d
+
+    # -- queries ------------------------------------------------------------------------
+    def obstacle_distance(self, index: int, geom) -> float:
+        """Distance (mm) from a shapely geometry to obstacle ``index`` (<= 0 inside/touching)."""
+        d = shapely.distance(self.geoms[index], geom)
+        r = self._radii[index]
+        if r > 0.0:
+            return float(d - r)
+        if d == 0.0 and isinstance(geom, ShapelyPoint):
+            # inside a polygon: negative depth, distance to its boundary
+            return -float(shapely.distance(self.geoms[index].exterior, geom))
+        return float(d)
+
+    def candidates(self, geom, reach: float) -> np.ndarray:
+        """Indices of obstacles that may lie within ``reach`` mm of ``geom`` (STRtree query)."""
+        if self.tree is None:
+            return np.zeros(0, dtype=int)
+        if not self.obstacles:
+            return np.zeros(0, dtype=int)
+        max_r = float(self._radii.max()) if len(self._radii) else 0.0
+        return self.tree.query(geom, predicate="dwithin", distance=reach + max_r)
+
+    def clearance(self, geom, robot_radius: float, reach: float = 1e9) -> tuple[float, str | None]:
+        """Smallest (distance - robot_radius) from ``geom`` (robot centre locus) to any obstacle,
+        and the id of that obstacle. ``reach`` bounds the search (mm beyond the radius); when no
+        obstacle lies within it, returns (inf, None)."""
+        best, best_id = math.inf, None
+        if self.obstacles:
+            idx = self.candidates(geom, robot_radius + reach) if reach < 1e9 else range(len(self.obstacles))
+            for i in idx:
+                d = self.obstacle_distance(int(i), geom) - robot_radius
+                if d < best:
+                    best, best_id = d, self.obstacles[int(i)].id
+        return best, best_id
+
+    def bounds_clearance(self, pts: np.ndarray, robot_radius: float) -> float:
+        """Smallest distance (mm) between the robot disk at points ``pts`` and the bounds' edges
+        (negative when the disk leaves the bounds); inf without bounds."""
+        if self.bounds is None or len(pts) == 0:
+            return math.inf
+        b = self.bounds
+        m = np.minimum.reduce([pts[:, 0] - b.xmin, b.xmax - pts[:, 0], pts[:, 1] - b.ymin, b.ymax - pts[:, 1]])
+        return float(m.min() - robot_radius)
+
+    def point_clearance(self, p: Point, robot_radius: float) -> tuple[float, str | None]:
+        """Clearance of the robot disk centred at ``p`` (obstacles and bounds)."""
+        c, oid = self.clearance(ShapelyPoint(p), robot_radius)
+        bc = self.bounds_clearance(np.array([p], dtype=float), robot_radius)
+        if bc < c:
+            return bc, "bounds"
+        return c, oid
+
+
+def polyline_geometry(pts: Sequence[Point] | np.ndarray):
+    """A shapely geometry for a sampled path (a Point if it has a single distinct point)."""
+    arr = np.asarray(pts, dtype=float)
+    if len(arr) == 1 or (len(arr) > 1 and np.allclose(arr, arr[0])):
+        return ShapelyPoint(arr[0])
+    return LineString(arr)

@@ -18,7 +18,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m nav.demo
+	$(BIN)/python -m service.demo
 
 run: $(STAMP)
 	$(BIN)/python -m service.run_all

@@ -278,19 +278,19 @@ class Reference:
             return RefState(x, y, th, 0.0, 0.0, 0.0, 0.0, False)
         i = int(np.searchsorted(self._t, t, side="right")) - 1
         i = min(max(i, 0), len(self._t) - 2)
-        tau = t - self._t[i]
+        tau = float(t - self._t[i])
         k = int(self._piece_of[i])
         if self._dwell[i]:
             s = float(self._s[i])
             x, y, th, _ = self.pose_at_s(s, k)
-            span = self._t[i + 1] - self._t[i]
-            turn = self._dwell_turn[i]
+            span = float(self._t[i + 1] - self._t[i])
+            turn = float(self._dwell_turn[i])
             frac = tau / span if span > 0 else 1.0
             w = turn / span if span > 0 else 0.0
             return RefState(x, y, th - turn * (1.0 - frac), 0.0, w, 0.0, s, False)
         a = float(self._acc[i])
         v0 = float(self._v[i])
-        v = max(v0 + a * tau, 0.0)
+        v = max(v0 + a * float(tau), 0.0)
         s = float(self._s[i] + v0 * tau + 0.5 * a * tau * tau)
         s = min(max(s, float(self._s[i])), float(self._s[i + 1]))
         x, y, th, kappa = self.pose_at_s(s, k)

@@ -166,12 +166,14 @@ def simulate(
     x, y, th = (float(v) for v in start_pose)
     if reference is None:
         segs, plan_start = _segments_of(result_or_segments)
+        if plan_start is None:
+            plan_start = tuple(map(float, segs[0].start_point)) if segs else (x, y)
         reference = Reference(
             segs,
             cruise_speed_mm_s=speed_mm_s,
             accel_mm_s2=accel_mm_s2,
             robot=robot,
-            start_point=plan_start if plan_start is not None else (x, y),
+            start_point=plan_start,
             heading=th,
         )
     dt = 1.0 / control_hz

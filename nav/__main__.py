@@ -1,0 +1,5 @@
+import sys
+
+from nav.cli import main
+
+sys.exit(main())

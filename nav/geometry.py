@@ -142,16 +142,17 @@ def circle_step(radius: float, sagitta_mm: float) -> float:
 def group_hull(obstacles, sagitta_mm: float, max_vertices_per_circle: int = 256) -> np.ndarray:
     """Counter-clockwise convex-hull vertices (N, 2) of a group of obstacles.
 
-    Circles are represented by points on their boundary spaced so that a chord strays at most
-    ``sagitta_mm`` inside the circle; so every vertex lies on a true obstacle boundary and the
-    hull's edges stay within ``sagitta_mm`` of the true silhouette."""
+    Circles are represented by a circumscribed regular polygon whose vertices lie at most
+    ``sagitta_mm`` outside the circle: the hull's edges never enter an obstacle, and every
+    vertex is within ``sagitta_mm`` of a true obstacle boundary."""
     pts: list[np.ndarray] = []
     for ob in obstacles:
         if isinstance(ob, CircleObstacle):
             n = int(math.ceil(TWO_PI / circle_step(ob.radius, sagitta_mm)))
             n = min(max(n, 8), max_vertices_per_circle)
             a = np.linspace(0.0, TWO_PI, n, endpoint=False)
-            pts.append(np.column_stack([ob.center[0] + ob.radius * np.cos(a), ob.center[1] + ob.radius * np.sin(a)]))
+            rv = ob.radius / math.cos(math.pi / n)  # circumscribed: no edge enters the circle
+            pts.append(np.column_stack([ob.center[0] + rv * np.cos(a), ob.center[1] + rv * np.sin(a)]))
         else:
             pts.append(np.asarray(ob.points, dtype=float))
     return convex_hull_ccw(np.vstack(pts))

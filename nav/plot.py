@@ -86,7 +86,7 @@ def _draw_world(ax, world) -> None:
                     fontweight="bold")
 
 
-def _draw_plan(ax, path_result, show_plan_line: bool = True) -> None:
+def _draw_plan(ax, path_result, show_plan_line: bool = True, under_trajectory: bool = True) -> None:
     if path_result is None:
         return
     for fs in _get(path_result, "free_segments", ()) or ():
@@ -103,7 +103,8 @@ def _draw_plan(ax, path_result, show_plan_line: bool = True) -> None:
     if show_plan_line:
         poly = _arr(_get(path_result, "polyline", None))
         if len(poly):
-            ax.plot(poly[:, 0], poly[:, 1], color=C_PLAN, lw=PLAN_LW, ls="-", alpha=PLAN_ALPHA, zorder=5,
+            lw, alpha = (PLAN_LW, PLAN_ALPHA) if under_trajectory else (2.0, 1.0)
+            ax.plot(poly[:, 0], poly[:, 1], color=C_PLAN, lw=lw, ls="-", alpha=alpha, zorder=5,
                     solid_capstyle="round")
 
 
@@ -229,7 +230,7 @@ def plot_path(world, path_result, out_png: str, title: str | None = None, robot:
     fig = Figure(figsize=(7.5, 8.0))
     ax = fig.add_subplot(1, 1, 1)
     _draw_world(ax, world)
-    _draw_plan(ax, path_result)
+    _draw_plan(ax, path_result, under_trajectory=False)
     start = _get(path_result, "start")
     goal = _get(path_result, "goal")
     start = _pt(start) if start is not None else None

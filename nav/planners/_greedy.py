@@ -11,9 +11,9 @@ is returned as exact lines and arcs; :func:`nav.planning.plan` validates it agai
 obstacle (the paper's Fig. 9 shows why that is needed).
 
 Reading choices (documented in docs/algorithms.md):
-- a group's endpoints are vertices of its convex hull; a circle contributes points of its
-  boundary spaced so that the hull strays at most delta/2 inside it (exact tangents are what
-  these points tend to). Seen from P, the endpoint bearings are those of the tangents to the
+- a group's endpoints are vertices of its convex hull; a circle contributes the vertices of a
+  circumscribed regular polygon at most delta/2 (0.5 mm when delta = 0) outside it (exact
+  tangent points are what these vertices tend to). Seen from P, the endpoint bearings are those of the tangents to the
   dangerous circles, so the straight leg to the chosen circle keeps R_D from the endpoint.
 - when the segment from the point where the path leaves a dangerous circle still hits the same
   group, the next turning point is the next hull vertex on the same side (the path wraps the
@@ -64,7 +64,7 @@ class GreedyTangentPlanner(Planner):
     def compute(self, start: Point, goal: Point) -> RawPlan:
         world = self.world
         R_D = self.danger_radius
-        hit_radius = self.robot.radius_mm + 0.5 * self.margin_mm
+        hit_radius = self.robot.radius_mm + 0.5 * self.margin_mm - 1e-6
         circles: list[OrientedCircle] = []
         sides: dict[tuple[int, ...], int] = {}
         last: tuple[tuple[int, ...], int] | None = None  # (group, hull vertex index) of the last circle

@@ -267,6 +267,28 @@ class Reference:
             return 0.0
         return float(np.interp(s, self._s, self._v))
 
+    def time_at_s(self, s: float) -> float:
+        """The time (s) at which the reference passes arc length ``s`` (the first time, before a
+        corner's dwell); for resuming a paused mission from the robot's progress."""
+        if self.length_mm <= 0.0:
+            return 0.0
+        s = min(max(s, 0.0), self.length_mm)
+        i = int(np.searchsorted(self._s, s, side="left"))
+        if i <= 0:
+            return 0.0
+        i = min(i, len(self._s) - 1)
+        s0, s1 = float(self._s[i - 1]), float(self._s[i])
+        t0, t1 = float(self._t[i - 1]), float(self._t[i])
+        if s1 <= s0:
+            return t0
+        v0, v1 = float(self._v[i - 1]), float(self._v[i])
+        a = (v1 * v1 - v0 * v0) / (2.0 * (s1 - s0))
+        d = s - s0
+        if abs(a) < 1e-12:
+            return t0 + (d / v0 if v0 > 0 else 0.0)
+        vs = math.sqrt(max(v0 * v0 + 2.0 * a * d, 0.0))
+        return min(t0 + (vs - v0) / a, t1)
+
     def sample(self, t: float) -> RefState:
         """The reference at time ``t`` (s since its start). Before 0 it waits at the start; from
         ``duration_s`` on it stays at the end with ``v = w = 0`` and ``done`` set."""

@@ -1,0 +1,94 @@
+"""The Zenoh key expressions of CONTRACT.md, under a configurable prefix (default ``khepera``).
+
+Payloads are JSON (UTF-8). See CONTRACT.md for the fields; additions of this project:
+``{prefix}/sim/truth`` (the simulator's ground truth, same shape as odom),
+``{prefix}/sim/pose`` (a queryable on sim_robot: get without payload -> truth pose; get with
+``{"x", "y", "theta"}`` -> sets the pose, replies with the new one) and
+``{prefix}/sensors/proximity`` (``{"stamp", "seq", "values": [8 ints]}``, the IR ring).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["Keys", "validate_prefix"]
+
+_FORBIDDEN = set("*$?#")
+
+
+def validate_prefix(prefix: str) -> str:
+    """Return ``prefix`` if it is a usable key-expression prefix, else raise ValueError."""
+    if not isinstance(prefix, str) or not prefix:
+        raise ValueError("key prefix must be a non-empty string")
+    if prefix.startswith("/") or prefix.endswith("/") or "//" in prefix:
+        raise ValueError(f"key prefix {prefix!r} must not start or end with '/' nor contain '//'")
+    bad = sorted(_FORBIDDEN.intersection(prefix))
+    if bad or any(c.isspace() for c in prefix):
+        raise ValueError(f"key prefix {prefix!r} must not contain wildcards, '$', '?', '#' or spaces")
+    return prefix
+
+
+@dataclass(frozen=True, slots=True)
+class Keys:
+    """Every key expression of the project for one robot (``prefix``)."""
+
+    prefix: str = "khepera"
+
+    def __post_init__(self) -> None:
+        validate_prefix(self.prefix)
+
+    def key(self, suffix: str) -> str:
+        """``{prefix}/{suffix}``."""
+        return f"{self.prefix}/{suffix.lstrip('/')}"
+
+    @property
+    def odom(self) -> str:
+        return f"{self.prefix}/odom"
+
+    @property
+    def cmd_wheels(self) -> str:
+        return f"{self.prefix}/cmd/wheels"
+
+    @property
+    def sim_truth(self) -> str:
+        return f"{self.prefix}/sim/truth"
+
+    @property
+    def sim_pose(self) -> str:
+        """Queryable served by sim_robot (get / set the ground-truth pose)."""
+        return f"{self.prefix}/sim/pose"
+
+    @property
+    def proximity(self) -> str:
+        return f"{self.prefix}/sensors/proximity"
+
+    @property
+    def alive_robot(self) -> str:
+        """Liveliness token of the robot side (sim_robot, or the real robot's bridge)."""
+        return f"{self.prefix}/alive/robot"
+
+    @property
+    def alive_controller(self) -> str:
+        """Liveliness token of the controller service."""
+        return f"{self.prefix}/alive/controller"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    @property
+    def mission_state(self) -> str:
+        return f"{self.prefix}/mission/state"
+
+    @property
+    def mission_path(self) -> str:
+        return f"{self.prefix}/mission/path"
+
+    @property
+    def telemetry(self) -> str:
+        return f"{self.prefix}/control/telemetry"
+
+    @property
+    def all(self) -> str:
+        """``{prefix}/**``: everything of this robot."""
+        return f"{self.prefix}/**"

@@ -1,0 +1,238 @@
+"""HAL backend ``sim``: the simulated Khepera IV (``sim_robot``) over Zenoh.
+
+Subscribes ``{prefix}/odom`` (keeps only the newest sample, stamped with the local
+``time.monotonic()`` at reception), publishes ``{prefix}/cmd/wheels`` with an increasing
+``seq``, and watches the liveliness token ``{prefix}/alive/robot``. Nothing blocks the
+caller: Zenoh callbacks only store the newest sample.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+
+import zenoh
+
+from hal.base import BackendInfo, HalError, RobotDisconnected, RobotInterface, RobotState, WheelCommand
+from hal.keys import Keys
+from hal.zenoh_config import make_config
+
+__all__ = ["SimBackend", "parse_odom"]
+
+_ODOM_FIELDS = ("x", "y", "theta", "v", "w", "vl", "vr")
+
+
+def parse_odom(payload: bytes, monotonic: float | None = None) -> RobotState:
+    """A :class:`RobotState` from an ``odom`` JSON payload; ValueError if unusable."""
+    doc = json.loads(payload)
+    if not isinstance(doc, dict):
+        raise ValueError("odom payload is not a JSON object")
+    vals = {}
+    for name in _ODOM_FIELDS:
+        v = doc.get(name, 0.0) if name not in ("x", "y", "theta") else doc[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"odom field {name} is not a finite number")
+        vals[name] = float(v)
+    seq = doc.get("seq", 0)
+    stamp = doc.get("stamp", 0.0)
+    return RobotState(
+        seq=int(seq) if isinstance(seq, (int, float)) and not isinstance(seq, bool) else 0,
+        stamp=float(stamp) if isinstance(stamp, (int, float)) and not isinstance(stamp, bool) else 0.0,
+        monotonic=time.monotonic() if monotonic is None else monotonic,
+        **vals,
+    )
+
+
+class SimBackend(RobotInterface):
+    """The ``sim`` backend.
+
+    session: an open Zenoh session owned by the caller (the service); or leave it out and give
+    ``config`` (a :class:`zenoh.Config`; default: connect to ``tcp/127.0.0.1:7447``), then the
+    backend opens its own session in :meth:`connect` and closes it in :meth:`close`.
+    prefix / keys: the key expressions. stale_s: odometry older than this counts as lost
+    (``connected`` turns False).
+
+    ``connect()`` declares the Zenoh entities (idempotent; it does not wait for the robot:
+    ``connected`` tells when it is there). ``read()`` returns the newest odometry (possibly
+    old: check ``state.age_s()``) or None. ``write()`` publishes one command.
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        session: zenoh.Session | None = None,
+        *,
+        config: zenoh.Config | None = None,
+        prefix: str = "khepera",
+        keys: Keys | None = None,
+        stale_s: float = 0.5,
+    ) -> None:
+        if session is not None and config is not None:
+            raise HalError("give either a zenoh session or a zenoh config, not both")
+        self.keys = keys or Keys(prefix)
+        self.stale_s = float(stale_s)
+        self._session = session
+        self._owns_session = session is None
+        self._config = config
+        self._lock = threading.Lock()
+        self._state: RobotState | None = None
+        self._alive = False
+        self._alive_changed = 0.0
+        self._seq = 0
+        self._last_command: WheelCommand | None = None
+        self._received = 0
+        self._bad = 0
+        self._declared = False
+        self._closed = False
+        self._sub_odom = None
+        self._sub_alive = None
+        self._pub_cmd = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def connect(self) -> None:
+        with self._lock:
+            if self._declared:
+                return
+            if self._closed:
+                raise HalError("sim backend is closed")
+        try:
+            if self._session is None:
+                conf = self._config or make_config(connect=["tcp/127.0.0.1:7447"])
+                self._session = zenoh.open(conf)
+            s = self._session
+            pub = s.declare_publisher(self.keys.cmd_wheels, express=True)
+            sub = s.declare_subscriber(self.keys.odom, self._on_odom)
+            alive = s.liveliness().declare_subscriber(self.keys.alive_robot, self._on_alive, history=True)
+        except zenoh.ZError as exc:
+            raise RobotDisconnected(f"sim backend: zenoh: {str(exc).split(' at /')[0]}") from None
+        with self._lock:
+            self._pub_cmd, self._sub_odom, self._sub_alive = pub, sub, alive
+            self._declared = True
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._declared = False
+            decls = [self._sub_alive, self._sub_odom, self._pub_cmd]
+            self._sub_alive = self._sub_odom = self._pub_cmd = None
+            self._alive = False
+        for d in decls:
+            if d is not None:
+                try:
+                    d.undeclare()
+                except zenoh.ZError:
+                    pass
+        if self._owns_session and self._session is not None:
+            try:
+                self._session.close()
+            except zenoh.ZError:
+                pass
+            self._session = None
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_odom(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        try:
+            state = parse_odom(sample.payload.to_bytes(), now)
+        except (ValueError, KeyError, TypeError):
+            self._bad += 1
+            return
+        with self._lock:
+            self._state = state
+            self._received += 1
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._alive = sample.kind == zenoh.SampleKind.PUT
+            self._alive_changed = time.monotonic()
+
+    # ------------------------------------------------------------------ interface
+    def read(self) -> RobotState | None:
+        with self._lock:
+            return self._state
+
+    def write(self, command: WheelCommand) -> None:
+        vl, vr = float(command.vl), float(command.vr)
+        if not (math.isfinite(vl) and math.isfinite(vr)):
+            raise HalError(f"wheel command must be finite, got {command!r}")
+        with self._lock:
+            pub = self._pub_cmd
+            if pub is None:
+                raise RobotDisconnected("sim backend is not connected (call connect())")
+            self._seq += 1
+            payload = json.dumps({"stamp": time.time(), "seq": self._seq, "vl": vl, "vr": vr})
+            self._last_command = WheelCommand(vl, vr)
+        try:
+            pub.put(payload)
+        except zenoh.ZError as exc:
+            raise RobotDisconnected(f"sim backend: publish failed: {exc}") from None
+
+    @property
+    def alive(self) -> bool:
+        """The liveliness token ``{prefix}/alive/robot`` is present."""
+        with self._lock:
+            return self._alive
+
+    @property
+    def stale(self) -> bool:
+        """No odometry yet, or the newest is older than ``stale_s``."""
+        state = self.read()
+        return state is None or state.age_s() > self.stale_s
+
+    @property
+    def connected(self) -> bool:
+        """The robot's liveliness token is present and odometry is fresh."""
+        return self.alive and not self.stale
+
+    @property
+    def last_command(self) -> WheelCommand | None:
+        with self._lock:
+            return self._last_command
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        return self._session
+
+    def info(self) -> BackendInfo:
+        state = self.read()
+        with self._lock:
+            detail = {
+                "prefix": self.keys.prefix,
+                "alive": self._alive,
+                "odom_received": self._received,
+                "odom_malformed": self._bad,
+                "commands_sent": self._seq,
+                "last_seq": state.seq if state else None,
+                "age_s": state.age_s() if state else None,
+                "stale_s": self.stale_s,
+            }
+        return BackendInfo(name=self.name, connected=self.connected, detail=detail)
+
+    # ------------------------------------------------------------------ simulator extras
+    def _query_pose(self, payload: str | None, timeout: float) -> tuple[float, float, float]:
+        s = self._session
+        if s is None or not self._declared:
+            raise RobotDisconnected("sim backend is not connected (call connect())")
+        try:
+            replies = s.get(self.keys.sim_pose, payload=payload, timeout=timeout)
+            for reply in replies:
+                if reply.ok is not None:
+                    doc = json.loads(reply.ok.payload.to_bytes())
+                    return float(doc["x"]), float(doc["y"]), float(doc["theta"])
+                raise HalError(f"sim pose query refused: {reply.err.payload.to_string()}")
+        except zenoh.ZError as exc:
+            raise RobotDisconnected(f"sim pose query failed: {exc}") from None
+        raise RobotDisconnected("no simulator answered the pose query")
+
+    def truth(self, timeout: float = 2.0) -> tuple[float, float, float]:
+        """The simulator's ground-truth pose (blocking query, not for the control loop)."""
+        return self._query_pose(None, timeout)
+
+    def set_pose(self, x: float, y: float, theta: float = 0.0, timeout: float = 2.0) -> tuple[float, float, float]:
+        """Teleport the simulated robot (truth and odometry); returns the new pose. Blocking."""
+        return self._query_pose(json.dumps({"x": float(x), "y": float(y), "theta": float(theta)}), timeout)

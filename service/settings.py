@@ -1,0 +1,245 @@
+"""The service's settings: one pydantic-settings class, filled from ``KHEPERA_*`` environment
+variables and overridden by command-line flags (a flag wins over the environment).
+
+Every flag of CONTRACT.md ("Processes") is here: ``--host``, ``--port``, ``--hal``, ``--db``,
+``--control-hz``, ``--listen``/``--connect`` (repeatable), ``--prefix``, ``--zenoh-config``; plus
+the service's own (``--robot-url``, ``--stale-ms``, limits, ...). The environment variable of a
+field is ``KHEPERA_`` + its name in capitals (``KHEPERA_PORT=8001``, ``KHEPERA_CONTROL_HZ=100``);
+list fields take JSON (``'["tcp/127.0.0.1:7447"]'``) or a comma-separated string.
+
+Zenoh endpoints: without ``--zenoh-config``, the service listens on ``tcp/127.0.0.1:7448`` unless
+``--listen`` is given and connects to ``tcp/127.0.0.1:7447`` unless ``--connect`` is given; with
+a config file, only the endpoints given as flags are added to the file's. Units: mm, mm/s, ms, Hz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+__all__ = ["DEFAULT_CONNECT", "DEFAULT_LISTEN", "Settings", "build_parser", "default_db_path", "parse_settings"]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_ROBOT_URL = "tcp://127.0.0.1:50007"
+
+
+def default_db_path() -> str:
+    """``$XDG_DATA_HOME/khepera-nav/khepera.db`` (``~/.local/share/...`` when unset)."""
+    base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
+    return os.path.join(base, "khepera-nav", "khepera.db")
+
+
+def _split_list(value: Any) -> Any:
+    """A comma-separated string or a JSON list (from the environment) -> list of str."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            import json
+
+            try:
+                return json.loads(text)
+            except ValueError:
+                raise ValueError(f"not a JSON list: {value!r}") from None
+        return [p.strip() for p in text.split(",") if p.strip()]
+    return value
+
+
+Endpoints = Annotated[list[str] | None, NoDecode]
+
+
+class Settings(BaseSettings):
+    """Everything the service can be told (see the module docstring for the layering)."""
+
+    model_config = SettingsConfigDict(env_prefix="KHEPERA_", extra="ignore", validate_default=True)
+
+    # -- HTTP ----------------------------------------------------------------------------
+    host: str = Field("127.0.0.1", description="address the REST API binds to")
+    port: int = Field(8000, ge=0, le=65535, description="REST port (0: any free port)")
+    api_token: str | None = Field(None, description="when set, mutating requests need 'Authorization: Bearer TOKEN'")
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "warning"
+
+    # -- robot / HAL -----------------------------------------------------------------------
+    hal: Literal["sim", "khepera4"] = Field("sim", description="HAL backend")
+    robot_url: str = Field(DEFAULT_ROBOT_URL, description="khepera4: the agent's URL (tcp://HOST:PORT, serial://...)")
+    initial_pose: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="khepera4: pose the dead reckoning starts from (mm, mm, rad)"
+    )
+    stale_ms: float = Field(300.0, gt=0, le=10_000, description="odometry older than this means the robot is lost")
+
+    # -- persistence -----------------------------------------------------------------------
+    db: str = Field(default_factory=default_db_path, description="SQLite database file")
+
+    # -- control ---------------------------------------------------------------------------
+    control_hz: float = Field(50.0, gt=0, le=200, description="control loop rate (max 200 Hz)")
+    controller: Literal["smc", "kanayama"] = "smc"
+    default_speed_mm_s: float = Field(200.0, gt=0, description="cruise speed of a mission that does not say")
+    max_speed_mm_s: float = Field(800.0, gt=0, le=1000, description="largest cruise speed a mission may ask for")
+    accel_mm_s2: float = Field(300.0, gt=0, le=1000, description="reference acceleration limit")
+    default_tolerance_mm: float = Field(20.0, gt=0)
+    default_margin_mm: float = Field(10.0, ge=0, le=500, description="planning margin added to the robot radius")
+    diverge_mm: float = Field(150.0, gt=0, description="lateral error that fails a mission (tracking_diverged)")
+    goal_timeout_s: float = Field(
+        20.0, gt=0, description="time allowed after the reference has ended to settle at the goal"
+    )
+    trace_hz: float = Field(10.0, gt=0, le=200, description="rate of the stored mission trace")
+    state_hz: float = Field(5.0, ge=2, le=50, description="rate of mission/state publications while running")
+
+    # -- map limits ------------------------------------------------------------------------
+    max_obstacles: int = Field(5000, gt=0)
+    max_points_per_polygon: int = Field(1000, ge=3)
+    max_total_points: int = Field(100_000, ge=3)
+    max_abs_coordinate_mm: float = Field(1e7, gt=0)
+    max_request_bytes: int = Field(16 * 1024 * 1024, gt=0, description="largest accepted request body")
+
+    # -- zenoh -----------------------------------------------------------------------------
+    listen: Endpoints = Field(None, description=f"Zenoh listen endpoints (default {DEFAULT_LISTEN})")
+    connect: Endpoints = Field(None, description=f"Zenoh connect endpoints (default {DEFAULT_CONNECT})")
+    prefix: str = Field("khepera", description="key expression prefix")
+    zenoh_config: str | None = Field(None, description="Zenoh JSON5 config file")
+
+    @field_validator("listen", "connect", mode="before")
+    @classmethod
+    def _lists(cls, v: Any) -> Any:
+        return _split_list(v)
+
+    @field_validator("initial_pose", mode="before")
+    @classmethod
+    def _pose(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            parts = [p for p in v.replace(" ", "").split(",") if p]
+            if len(parts) not in (2, 3):
+                raise ValueError(f"expected X,Y[,THETA], got {v!r}")
+            v = [float(p) for p in parts] + ([0.0] if len(parts) == 2 else [])
+        return v
+
+    @field_validator("initial_pose")
+    @classmethod
+    def _pose_finite(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("initial pose must be finite numbers")
+        return v
+
+    @field_validator("prefix")
+    @classmethod
+    def _prefix(cls, v: str) -> str:
+        from hal.keys import validate_prefix
+
+        return validate_prefix(v)
+
+    @field_validator("zenoh_config")
+    @classmethod
+    def _zconf(cls, v: str | None) -> str | None:
+        if v is not None and not os.path.isfile(v):
+            raise ValueError(f"zenoh config file not found: {v}")
+        return v
+
+    # -- derived -----------------------------------------------------------------------------
+    @property
+    def listen_endpoints(self) -> list[str]:
+        if self.listen is not None:
+            return list(self.listen)
+        return [] if self.zenoh_config else [DEFAULT_LISTEN]
+
+    @property
+    def connect_endpoints(self) -> list[str]:
+        if self.connect is not None:
+            return list(self.connect)
+        return [] if self.zenoh_config else [DEFAULT_CONNECT]
+
+    @property
+    def stale_s(self) -> float:
+        return self.stale_ms / 1000.0
+
+    def map_limits(self):
+        from nav.world import MapLimits
+
+        return MapLimits(
+            max_obstacles=self.max_obstacles,
+            max_points_per_polygon=self.max_points_per_polygon,
+            max_total_points=self.max_total_points,
+            max_abs_coordinate_mm=self.max_abs_coordinate_mm,
+        )
+
+    def db_path(self) -> Path:
+        return Path(self.db).expanduser()
+
+
+# -- command line ------------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+#: flag -> (field, help); flags default to "not given" so that the environment applies
+_FLAGS: list[tuple[str, str, dict]] = [
+    ("--host", "host", {"metavar": "ADDR", "help": "REST bind address (default 127.0.0.1)"}),
+    ("--port", "port", {"type": int, "metavar": "PORT", "help": "REST port (default 8000; 0: any free port)"}),
+    ("--hal", "hal", {"metavar": "NAME", "help": "HAL backend: sim (default) or khepera4"}),
+    ("--robot-url", "robot_url", {"metavar": "URL", "help": f"khepera4 agent URL (default {DEFAULT_ROBOT_URL})"}),
+    ("--initial-pose", "initial_pose", {"metavar": "X,Y,THETA", "help": "khepera4: initial odometry pose"}),
+    ("--db", "db", {"metavar": "PATH", "help": "SQLite database (default $XDG_DATA_HOME/khepera-nav/khepera.db)"}),
+    ("--control-hz", "control_hz", {"type": float, "metavar": "HZ", "help": "control loop rate (default 50, max 200)"}),
+    ("--controller", "controller", {"metavar": "NAME", "help": "tracking controller: smc (default) or kanayama"}),
+    ("--stale-ms", "stale_ms", {"type": float, "metavar": "MS", "help": "odometry staleness limit (default 300)"}),
+    ("--speed", "default_speed_mm_s", {"type": float, "metavar": "MM_S", "help": "default cruise speed (200)"}),
+    ("--max-speed", "max_speed_mm_s", {"type": float, "metavar": "MM_S", "help": "largest cruise speed (800)"}),
+    ("--accel", "accel_mm_s2", {"type": float, "metavar": "MM_S2", "help": "reference acceleration (300)"}),
+    ("--tolerance", "default_tolerance_mm", {"type": float, "metavar": "MM", "help": "default goal tolerance (20)"}),
+    ("--margin", "default_margin_mm", {"type": float, "metavar": "MM", "help": "default planning margin (10)"}),
+    ("--diverge-mm", "diverge_mm", {"type": float, "metavar": "MM", "help": "lateral error bound (150)"}),
+    ("--goal-timeout-s", "goal_timeout_s", {"type": float, "metavar": "S", "help": "settling time allowed (20)"}),
+    ("--trace-hz", "trace_hz", {"type": float, "metavar": "HZ", "help": "stored trace rate (10)"}),
+    ("--state-hz", "state_hz", {"type": float, "metavar": "HZ", "help": "mission/state rate while running (5)"}),
+    ("--max-obstacles", "max_obstacles", {"type": int, "metavar": "N", "help": "map limit (5000)"}),
+    ("--max-points-per-polygon", "max_points_per_polygon", {"type": int, "metavar": "N", "help": "map limit (1000)"}),
+    ("--max-total-points", "max_total_points", {"type": int, "metavar": "N", "help": "map limit (100000)"}),
+    ("--api-token", "api_token", {"metavar": "TOKEN", "help": "require this bearer token on mutating requests"}),
+    ("--log-level", "log_level", {"metavar": "LEVEL", "help": "uvicorn log level (warning)"}),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from hal.zenoh_config import add_zenoh_args
+
+    p = _Parser(
+        prog="khepera-service",
+        description="Khepera IV controller service: REST API, control loop, Zenoh peer. "
+        "Every option can also come from a KHEPERA_<NAME> environment variable; a flag wins.",
+    )
+    for flag, dest, kw in _FLAGS:
+        p.add_argument(flag, dest=dest, default=argparse.SUPPRESS, **kw)
+    add_zenoh_args(p)
+    p.set_defaults(listen=argparse.SUPPRESS, connect=argparse.SUPPRESS, prefix=argparse.SUPPRESS,
+                   zenoh_config=argparse.SUPPRESS)
+    return p
+
+
+def _one_line(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(x) for x in err.get("loc", ())) or "settings"
+        msg = err.get("msg", "invalid")
+        parts.append(f"{loc}: {msg}")
+    return "; ".join(parts)
+
+
+def parse_settings(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> Settings:
+    """Settings from the environment and ``argv`` (flags win). Exits 2 with one line on bad
+    input."""
+    parser = parser or build_parser()
+    ns = parser.parse_args(argv)
+    given = vars(ns)
+    try:
+        return Settings(**given)
+    except ValidationError as exc:
+        parser.error(_one_line(exc))
+    raise AssertionError("unreachable")  # pragma: no cover

@@ -1,0 +1,290 @@
+"""The Khepera IV agent protocol (docs/khepera4-protocol.md) served over TCP for the simulator.
+
+``python -m sim_robot --protocol-port PORT`` starts this next to the Zenoh interface, so the
+real robot's backend (``hal.khepera4``) can be tested end to end against the simulated robot.
+Parsing and encoding come from :mod:`hal.protocol` (the same code the backend uses).
+
+Behaviour of the real agent it reproduces:
+
+- one controller at a time: a new connection takes over (the previous one is closed and the
+  wheels are stopped until the newcomer sends ``D``), so a controller that lost its link
+  without the agent noticing can always reconnect;
+- the deadman rule: no valid command for ``deadman_s`` (250 ms) -> wheels stopped; connection
+  closed -> wheels stopped;
+- speeds clamped to +-``MAX_SPEED_UNITS``, 32-bit wrapping encoder counters, ``z,<reason>``
+  errors, lines longer than ``MAX_LINE`` refused with ``z,line_too_long``.
+
+The simulator (thread-safe) is used through ``set_speed_units(l, r, now)`` (or
+``set_command(vl, vr, now)`` in mm/s), ``wheel_speed_units()`` (or ``wheel_speeds()``),
+``encoders()``, ``set_encoders(l, r)`` (or ``reset_encoders()``) and ``proximity()``.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import threading
+import time
+from typing import Any, Callable
+
+from hal.protocol import (
+    DEADMAN_S,
+    MAX_SPEED_UNITS,
+    PROTOCOL_VERSION,
+    SPEED_UNIT_MM_S,
+    LineAssembler,
+    ProtocolError,
+    encode_error,
+    encode_reply,
+    error_reason,
+    ir_values,
+    parse_command,
+    units_to_mm_s,
+    wrap_int32,
+)
+
+__all__ = ["ProtocolServer", "serve_in_thread"]
+
+log = logging.getLogger(__name__)
+
+#: firmware field of the ``b`` reply when there is no motor board (the simulator)
+SIM_FIRMWARE = -1
+
+
+class ProtocolServer:
+    """A TCP agent for one :class:`sim_robot.sim.Simulator`. Use :func:`serve_in_thread`."""
+
+    def __init__(
+        self,
+        simulator: Any,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        *,
+        deadman_s: float = DEADMAN_S,
+        poll_s: float = 0.01,
+        battery: tuple[int, int, int] = (7400, 100, 0),
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.simulator = simulator
+        self.deadman_s = float(deadman_s)
+        self.poll_s = float(poll_s)
+        self.battery = tuple(int(v) for v in battery)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._offsets = (0, 0)
+        self._active: _Client | None = None
+        self._threads: list[threading.Thread] = []
+        self.deadman_trips = 0
+        self.connections = 0
+        sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, int(port)))
+            sock.listen(4)
+        except OSError:
+            sock.close()
+            raise
+        sock.settimeout(0.1)
+        self._sock = sock
+        self.host = host
+        self.port: int = sock.getsockname()[1]
+        self._accept_thread = threading.Thread(target=self._accept_loop, name="kh4-proto-accept", daemon=True)
+
+    def start(self) -> "ProtocolServer":
+        self._accept_thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop accepting, close the client (wheels stopped) and join the threads."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        try:
+            self._sock.close()
+        except OSError:
+            pass
+        with self._lock:
+            client = self._active
+        if client is not None:
+            client.shutdown()
+        if self._accept_thread.is_alive() and self._accept_thread is not threading.current_thread():
+            self._accept_thread.join(timeout=2.0)
+        for t in list(self._threads):
+            if t is not threading.current_thread():
+                t.join(timeout=2.0)
+
+    def __enter__(self) -> "ProtocolServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def client_connected(self) -> bool:
+        with self._lock:
+            return self._active is not None
+
+    # -- threads --------------------------------------------------------------------------
+    def _accept_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                conn, addr = self._sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            if self._closed.is_set():
+                conn.close()
+                break
+            client = _Client(self, conn, addr)
+            with self._lock:
+                previous, self._active = self._active, client
+                self.connections += 1
+                self._threads = [t for t in self._threads if t.is_alive()]
+            if previous is not None:
+                previous.shutdown()
+            self._stop_wheels()  # the newcomer starts from standstill
+            t = threading.Thread(target=client.run, name=f"kh4-proto-client-{addr[1]}", daemon=True)
+            with self._lock:
+                self._threads.append(t)
+            t.start()
+
+    def _is_active(self, client: "_Client") -> bool:
+        with self._lock:
+            return self._active is client
+
+    def _release(self, client: "_Client") -> None:
+        """A client left: stop the wheels if it was the one in charge."""
+        with self._lock:
+            was_active = self._active is client
+            if was_active:
+                self._active = None
+        if was_active:
+            self._stop_wheels()
+
+    def _stop_wheels(self) -> None:
+        try:
+            self.simulator.set_command(0.0, 0.0, self._clock())
+        except Exception:  # noqa: BLE001 - the simulator going away must not kill the server
+            log.exception("protocol server: could not stop the wheels")
+
+    # -- commands -------------------------------------------------------------------------
+    def handle(self, letter: str, args: tuple[int, ...]) -> bytes:
+        """The reply to one parsed command (``kh4_*`` call of the real agent in brackets)."""
+        sim = self.simulator
+        if letter == "D":  # kh4_set_speed
+            lo, hi = -MAX_SPEED_UNITS, MAX_SPEED_UNITS
+            left, right = (max(lo, min(hi, a)) for a in args)
+            if hasattr(sim, "set_speed_units"):
+                sim.set_speed_units(left, right, self._clock())
+            else:
+                sim.set_command(units_to_mm_s(left), units_to_mm_s(right), self._clock())
+            return encode_reply("d")
+        if letter == "E":  # kh4_get_speed
+            if hasattr(sim, "wheel_speed_units"):
+                el, er = sim.wheel_speed_units()
+            else:
+                vl, vr = sim.wheel_speeds()
+                el, er = round(vl / SPEED_UNIT_MM_S), round(vr / SPEED_UNIT_MM_S)
+            return encode_reply("e", int(el), int(er))
+        if letter == "H":  # kh4_get_position
+            left, right = sim.encoders()
+            with self._lock:
+                ol, orr = self._offsets
+            return encode_reply("h", wrap_int32(int(left) + ol), wrap_int32(int(right) + orr))
+        if letter == "G":  # kh4_ResetEncoders (+ an offset for non-zero values)
+            with self._lock:
+                if hasattr(sim, "set_encoders"):
+                    sim.set_encoders(args[0], args[1])
+                    self._offsets = (0, 0)
+                else:
+                    sim.reset_encoders()
+                    self._offsets = (int(args[0]), int(args[1]))
+            return encode_reply("g")
+        if letter == "N":  # kh4_proximity_ir (the 8 ring sensors)
+            return encode_reply("n", *ir_values(list(sim.proximity())))
+        if letter == "V":  # kh4_battery_status
+            return encode_reply("v", *self.battery)
+        if letter == "B":  # agent version, kh4_revision
+            return encode_reply("b", PROTOCOL_VERSION, SIM_FIRMWARE)
+        return encode_error("unknown_command")  # pragma: no cover - parse_command filters
+
+
+class _Client:
+    def __init__(self, server: ProtocolServer, conn: socket.socket, addr) -> None:
+        self.server = server
+        self.conn = conn
+        self.addr = addr
+        self._gone = threading.Event()
+
+    def shutdown(self) -> None:
+        self._gone.set()
+        try:
+            self.conn.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+    def _reply(self, item: bytes | ProtocolError) -> tuple[bytes, bool]:
+        """(reply line, was a valid command)."""
+        if isinstance(item, ProtocolError):
+            return encode_error(error_reason(item)), False
+        try:
+            letter, args = parse_command(item)
+        except ProtocolError as exc:
+            return encode_error(error_reason(exc)), False
+        if not self.server._is_active(self):
+            return encode_error("hw_error"), False
+        try:
+            return self.server.handle(letter, args), True
+        except ProtocolError:
+            return encode_error("bad_args"), False
+        except Exception:  # noqa: BLE001 - simulator failure -> error reply, keep serving
+            log.exception("protocol server: command %s failed", letter)
+            return encode_error("hw_error"), False
+
+    def run(self) -> None:
+        server = self.server
+        conn = self.conn
+        lines = LineAssembler()
+        last_cmd = server._clock()
+        armed = False
+        try:
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(1.0)  # bound on sendall to a client that does not read
+            while not self._gone.is_set() and not server._closed.is_set():
+                readable, _, _ = select.select([conn], [], [], server.poll_s)
+                if readable:
+                    data = conn.recv(4096)
+                    if not data:
+                        break
+                    for item in lines.feed(data):
+                        reply, valid = self._reply(item)
+                        if valid:
+                            last_cmd = server._clock()
+                            armed = True
+                        conn.sendall(reply)
+                if armed and server._clock() - last_cmd > server.deadman_s:
+                    armed = False
+                    if server._is_active(self):
+                        server.deadman_trips += 1
+                        server._stop_wheels()
+        except (OSError, ValueError):
+            pass
+        finally:
+            try:
+                conn.close()
+            except OSError:
+                pass
+            server._release(self)
+
+
+def serve_in_thread(simulator: Any, host: str = "127.0.0.1", port: int = 0, **kwargs: Any) -> ProtocolServer:
+    """Serve the agent protocol for ``simulator`` on ``host:port`` (0: a free port) in threads.
+
+    Returns the started :class:`ProtocolServer`; ``.port`` is the bound port, ``.close()``
+    stops it. Keyword options: ``deadman_s`` (0.25), ``poll_s`` (0.01), ``battery``
+    ``(mV, percent, charging)``, ``clock`` (the ``now`` passed to ``set_command``).
+    """
+    return ProtocolServer(simulator, host, port, **kwargs).start()

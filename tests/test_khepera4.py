@@ -1,0 +1,609 @@
+"""The real robot's backend (hal.khepera4), its transports and the simulator's protocol server.
+
+Against tests/fake_agent.py (TCP and pty), sim_robot.protocol_server in-process, and a real
+``python -m sim_robot --protocol-port`` process (integration).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+
+import pytest
+
+from hal.base import HalError, RobotDisconnected, WheelCommand
+from hal.khepera4 import Khepera4Backend
+from hal.protocol import (
+    INT32_MAX,
+    ProtocolError,
+    encode_command,
+    encode_set_speed,
+    mm_s_to_units,
+    parse_reply,
+)
+from hal.transport import LinkTimeout, SerialTransport, TcpTransport, transport_from_url
+from tests.fake_agent import FakeAgent
+from tests.procs import free_port, query_json, start_sim_robot, wait_for, zenoh_session
+
+pytestmark = pytest.mark.timeout(60)
+
+
+# -- fixtures -------------------------------------------------------------------------------
+@pytest.fixture
+def agent():
+    a = FakeAgent().start()
+    try:
+        yield a
+    finally:
+        a.close()
+
+
+@pytest.fixture
+def make_backend():
+    made: list[Khepera4Backend] = []
+
+    def make(target, **kw) -> Khepera4Backend:
+        kw.setdefault("timeout_s", 0.2)
+        b = Khepera4Backend(target, **kw)
+        made.append(b)
+        return b
+
+    try:
+        yield make
+    finally:
+        for b in made:
+            b.close()
+
+
+def _tcp(agent: FakeAgent) -> str:
+    return f"tcp://127.0.0.1:{agent.port}"
+
+
+def _drive(backend: Khepera4Backend, vl: float, vr: float, until, timeout: float, period: float = 0.02) -> None:
+    """Write (vl, vr) at the control rate until ``until(state)`` or ``timeout``, then stop."""
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            backend.write(WheelCommand(vl, vr))
+            s = backend.read()
+            if s is not None and until(s):
+                break
+            time.sleep(period)
+    finally:
+        backend.write(WheelCommand(0.0, 0.0))
+
+
+def _wait_stopped(backend: Khepera4Backend, timeout: float = 3.0):
+    """Keep writing zeros until two consecutive samples show standing wheels and equal pose."""
+    last = None
+
+    def still():
+        nonlocal last
+        backend.write(WheelCommand(0.0, 0.0))
+        s = backend.read()
+        ok = (s is not None and last is not None and s.seq > last.seq and s.vl == 0 and s.vr == 0
+              and (s.x, s.y, s.theta) == (last.x, last.y, last.theta))
+        last = s
+        return ok
+
+    assert wait_for(still, timeout, interval=0.05), "the robot did not stop"
+    return backend.read()
+
+
+# -- commands and odometry against the fake agent -------------------------------------------
+def test_commands_are_sent_in_firmware_units(agent, make_backend):
+    b = make_backend(_tcp(agent))
+    b.connect()
+    b.activate()
+    b.write(WheelCommand(200.0, 200.0))
+    assert wait_for(lambda: agent.units == (295, 295), 1.0), agent.units
+    b.write(WheelCommand(-200.0, 100.0))
+    assert wait_for(lambda: agent.units == (-295, 147), 1.0), agent.units
+    # beyond the robot's 1000 mm/s: clamped per wheel to 1474 units (999.5 mm/s)
+    b.write(WheelCommand(5000.0, -5000.0))
+    assert wait_for(lambda: agent.units == (1474, -1474), 1.0), agent.units
+    assert b.info().detail["sent_units"] == [1474, -1474]
+    with pytest.raises(HalError):
+        b.write(WheelCommand(math.nan, 0.0))
+    b.write(WheelCommand(0.0, 0.0))
+    assert wait_for(lambda: agent.units == (0, 0), 1.0)
+
+
+def test_odometry_straight_one_metre_matches_truth(agent, make_backend):
+    b = make_backend(_tcp(agent))
+    b.connect()
+    b.activate()
+    _drive(b, 800.0, 800.0, lambda s: s.x >= 1000.0, timeout=4.0)
+    s = _wait_stopped(b)
+    tx, ty, tth = agent.truth()
+    assert tx == pytest.approx(1000.0, abs=40.0)
+    assert s.x == pytest.approx(tx, rel=0.01)
+    assert abs(s.y - ty) < 1.0 and abs(s.theta - tth) < 1e-3
+    left, right = agent.distance_mm()
+    assert s.x == pytest.approx((left + right) / 2, abs=0.05)  # exact dead reckoning of the counters
+
+
+def test_odometry_turn_and_arc(agent, make_backend):
+    b = make_backend(_tcp(agent))
+    b.connect()
+    b.activate()
+    _drive(b, -150.0, 150.0, lambda s: s.theta >= 1.5, timeout=3.0)  # about 90 degrees in place
+    _drive(b, 150.0, 300.0, lambda s: s.x <= -120.0, timeout=3.0)  # a left arc (radius 158 mm)
+    s = _wait_stopped(b)
+    tx, ty, tth = agent.truth()
+    assert math.hypot(s.x - tx, s.y - ty) < 0.01 * max(1.0, math.hypot(tx, ty)) + 0.5
+    assert abs(math.remainder(s.theta - tth, 2 * math.pi)) < 0.01 * abs(tth) + 1e-3
+
+
+def test_state_fields_seq_and_clocks(agent, make_backend):
+    b = make_backend(_tcp(agent), odom_hz=100.0)
+    assert b.read() is None
+    b.connect()
+    b.activate()
+    b.write(WheelCommand(100.0, 300.0))
+    assert wait_for(lambda: b.read() is not None and b.read().vr > 0, 1.0)
+    s1 = b.read()
+    time.sleep(0.1)
+    s2 = b.read()
+    assert s2.seq > s1.seq + 3  # about 100 Hz
+    assert s2.monotonic > s1.monotonic and s2.age_s() < 0.1
+    assert abs(s2.stamp - time.time()) < 1.0
+    assert s2.vl == pytest.approx(147 * 0.6781) and s2.vr == pytest.approx(442 * 0.6781)
+    assert s2.v == pytest.approx((s2.vl + s2.vr) / 2)
+    assert s2.w == pytest.approx((s2.vr - s2.vl) / 105.4)
+    info = b.info()
+    assert info.name == "khepera4" and info.connected
+    assert info.detail["agent"]["firmware_version"] == "E" and info.detail["agent"]["protocol"] == 1
+    assert wait_for(lambda: b.proximity() is not None and b.battery() is not None, 1.5)
+    assert b.proximity() == (10, 20, 30, 1000, 40, 50, 60, 70)
+    assert b.battery() == {"voltage_mv": 7600, "percent": 87, "charging": True}
+
+
+def test_encoder_counters_wrap_around(make_backend):
+    with FakeAgent(start_counts=(INT32_MAX - 3000, INT32_MAX - 3000)).start() as a:
+        b = make_backend(_tcp(a))
+        b.connect()
+        b.activate()
+        _drive(b, 500.0, 500.0, lambda s: s.x >= 200.0, timeout=2.0)
+        s = _wait_stopped(b)
+        assert a.encoders()[0] < 0  # the counters did wrap
+        assert s.x == pytest.approx(a.truth()[0], abs=0.1)
+        assert b.stats["rebaselines"] == 0
+
+
+def test_reset_pose(agent, make_backend):
+    b = make_backend(_tcp(agent), initial_pose=(100.0, 200.0, math.pi / 2))
+    b.connect()
+    assert wait_for(lambda: b.read() is not None, 1.0)
+    assert (b.read().x, b.read().y) == (100.0, 200.0) and b.read().theta == pytest.approx(math.pi / 2)
+    b.reset_pose(-5.0, 7.0, 0.0)
+    assert wait_for(lambda: (b.read().x, b.read().y) == (-5.0, 7.0), 1.0)
+
+
+def test_close_stops_the_wheels(agent, make_backend):
+    b = make_backend(_tcp(agent))
+    b.connect()
+    b.activate()
+    b.write(WheelCommand(300.0, 300.0))
+    assert wait_for(lambda: agent.units == (442, 442), 1.0)
+    t0 = time.monotonic()
+    b.close()
+    assert time.monotonic() - t0 < 0.5
+    assert agent.speed_commands()[-1][1] == (0, 0)
+    assert agent.units == (0, 0)
+    assert not b.connected
+    b.close()  # idempotent
+
+
+def test_stale_command_is_replaced_by_zero(agent, make_backend):
+    b = make_backend(_tcp(agent), command_timeout_s=0.15)
+    b.connect()
+    b.activate()
+    b.write(WheelCommand(300.0, 300.0))  # and then the controller hangs
+    assert wait_for(lambda: agent.units == (442, 442), 0.5)
+    t0 = time.monotonic()
+    assert wait_for(lambda: agent.units == (0, 0), 1.0)
+    assert time.monotonic() - t0 < 0.3
+    assert b.connected  # polling goes on
+
+
+def test_zenoh_odom_published(agent, make_backend):
+    import zenoh
+
+    from hal.zenoh_config import make_config
+
+    session = zenoh.open(make_config(multicast=False))
+    got: list[dict] = []
+    try:
+        sub = session.declare_subscriber("kh4test/odom", lambda s: got.append(json.loads(s.payload.to_bytes())))
+        b = make_backend(_tcp(agent), zenoh_session=session, prefix="kh4test")
+        b.connect()
+        b.write(WheelCommand(100.0, 100.0))
+        assert wait_for(lambda: len(got) >= 5, 2.0)
+        doc = got[-1]
+        assert set(doc) == {"stamp", "seq", "x", "y", "theta", "v", "w", "vl", "vr"}
+        assert doc["seq"] > got[0]["seq"]
+        b.close()
+        sub.undeclare()
+    finally:
+        session.close()
+
+
+# -- failures: unreachable, dropped, silent, garbled -----------------------------------------
+def test_connect_refused_raises_promptly(make_backend):
+    port = free_port()
+    b = make_backend(f"tcp://127.0.0.1:{port}", timeout_s=0.3)
+    t0 = time.monotonic()
+    with pytest.raises(RobotDisconnected):
+        b.connect()
+    assert time.monotonic() - t0 < 0.5
+    assert not b.connected and b.read() is None
+    assert b.info().detail["last_error"]
+    with pytest.raises(RobotDisconnected):
+        b.write(WheelCommand(0.0, 0.0))
+
+
+def test_connect_to_a_mute_server_raises_within_the_timeout(make_backend):
+    with socket.socket() as srv:  # accepts (backlog) but never answers
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        b = make_backend(f"tcp://127.0.0.1:{srv.getsockname()[1]}", timeout_s=0.25)
+        t0 = time.monotonic()
+        with pytest.raises(RobotDisconnected):
+            b.connect()
+        assert time.monotonic() - t0 < 0.6
+
+
+def test_dropped_connection_detected_not_hung_and_reconnected(agent, make_backend):
+    b = make_backend(_tcp(agent), backoff_initial_s=0.05, backoff_max_s=0.2)
+    b.connect()
+    b.activate()
+    b.write(WheelCommand(200.0, 200.0))
+    assert wait_for(lambda: agent.units == (295, 295), 1.0)
+    seq_before = b.read().seq
+    agent.stop()  # agent gone: connection closed, nobody listening
+    t0 = time.monotonic()
+    assert wait_for(lambda: not b.connected, 0.5), "loss not detected within 0.5 s"
+    assert time.monotonic() - t0 < 0.5
+    assert agent.units == (0, 0)  # the agent stopped the wheels on the disconnect
+    # the caller is never blocked
+    t1 = time.monotonic()
+    for _ in range(50):
+        b.read()
+        with pytest.raises(RobotDisconnected):
+            b.write(WheelCommand(100.0, 100.0))
+        b.info()
+    assert time.monotonic() - t1 < 0.1
+    info = b.info()
+    assert not info.connected and info.detail["last_error"]
+    assert "connection closed" in info.detail["disconnect_reason"]
+    assert info.detail["disconnected_for_s"] > 0
+    assert info.detail["disconnects"] == 1
+    # the agent comes back on the same port: the backend reconnects by itself
+    agent.start()
+    assert wait_for(lambda: b.connected, 3.0), b.info().detail
+    assert b.info().detail["reconnects"] >= 1 and b.info().detail["disconnected_for_s"] is None
+    assert agent.units == (0, 0)  # after a reconnect the wheels wait for a new command
+    assert wait_for(lambda: b.read().seq > seq_before + 5, 1.0)
+    b.write(WheelCommand(200.0, 200.0))
+    assert wait_for(lambda: agent.units == (295, 295), 1.0)
+
+
+def test_connection_dropped_by_agent_reconnects_at_once(agent, make_backend):
+    b = make_backend(_tcp(agent), backoff_initial_s=0.05)
+    b.connect()
+    assert wait_for(lambda: b.read() is not None, 1.0)
+    agent.drop()  # link reset, agent still listening
+    assert wait_for(lambda: agent.connections >= 2 and b.connected, 2.0)
+    n = b.read().seq
+    assert wait_for(lambda: b.read().seq > n + 3, 1.0)
+
+
+def test_silent_agent_times_out_and_recovers(agent, make_backend):
+    b = make_backend(_tcp(agent), timeout_s=0.15, backoff_initial_s=0.05, backoff_max_s=0.2)
+    b.connect()
+    assert wait_for(lambda: b.read() is not None, 1.0)
+    agent.silent = True
+    t0 = time.monotonic()
+    assert wait_for(lambda: not b.connected, 0.5)
+    assert time.monotonic() - t0 < 0.5
+    assert b.info().detail["timeouts"] >= 1
+    t1 = time.monotonic()
+    b.read()
+    assert time.monotonic() - t1 < 0.01
+    agent.silent = False
+    assert wait_for(lambda: b.connected, 2.0)
+
+
+def test_garbled_replies_are_counted_and_skipped(agent, make_backend):
+    b = make_backend(_tcp(agent))
+    b.connect()
+    b.activate()
+    assert wait_for(lambda: b.read() is not None, 1.0)
+    for kind in ("noise", "wrong_letter", "nonint", "oversized", "noise"):
+        agent.inject(kind)
+    b.write(WheelCommand(300.0, 300.0))
+    assert wait_for(lambda: b.stats["garbled"] >= 5, 2.0), b.stats
+    assert b.connected
+    _drive(b, 300.0, 300.0, lambda s: s.x >= 150.0, timeout=2.0)
+    s = _wait_stopped(b)
+    assert s.x == pytest.approx(agent.truth()[0], rel=0.01)
+    assert "protocol" in (b.info().detail["last_error"] or "")
+
+
+def test_persistent_garbage_is_treated_as_a_lost_link(agent, make_backend):
+    b = make_backend(_tcp(agent), max_consecutive_errors=3, backoff_initial_s=0.05)
+    b.connect()
+    assert wait_for(lambda: b.read() is not None, 1.0)
+    agent.inject("noise", 3)
+    assert wait_for(lambda: b.stats["disconnects"] >= 1, 1.0), b.stats
+    assert wait_for(lambda: b.connected, 2.0)
+
+
+# -- serial path ----------------------------------------------------------------------------
+def test_serial_over_pty(make_backend):
+    with FakeAgent() as a:
+        path = a.open_pty()
+        b = make_backend(f"serial://{path}?baud=115200")
+        assert b.info().detail["transport"] == f"serial:{path}@115200"
+        b.connect()
+        b.activate()
+        _drive(b, 600.0, 600.0, lambda s: s.x >= 300.0, timeout=3.0)
+        s = _wait_stopped(b)
+        assert s.x == pytest.approx(a.truth()[0], rel=0.01)
+        assert a.units == (0, 0)
+
+
+def test_loop_url_echoes_and_is_no_agent(make_backend):
+    t = SerialTransport("loop://", timeout_s=0.1)
+    with t:
+        assert t.request(b"E") == b"E\n"  # loop:// sends the command back
+        with pytest.raises(ProtocolError):
+            parse_reply(t.request(encode_command("E")), "e")
+    b = make_backend("loop://", timeout_s=0.1)
+    t0 = time.monotonic()
+    with pytest.raises(RobotDisconnected):
+        b.connect()
+    assert time.monotonic() - t0 < 0.3
+
+
+def test_transport_urls_and_timeouts():
+    assert isinstance(transport_from_url("tcp://10.0.0.5:1234"), TcpTransport)
+    assert transport_from_url("tcp://robot").describe() == "tcp://robot:50007"
+    assert transport_from_url("serial:///dev/ttyUSB0?baud=57600").describe() == "serial:/dev/ttyUSB0@57600"
+    assert isinstance(transport_from_url("/dev/ttyACM0"), SerialTransport)
+    assert isinstance(transport_from_url("socket://127.0.0.1:5"), SerialTransport)
+    for bad in ("", "robot", "tcp://:5", "serial://"):
+        with pytest.raises(HalError):
+            transport_from_url(bad)
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        t = TcpTransport("127.0.0.1", srv.getsockname()[1], timeout_s=0.1)
+        t.open()
+        t0 = time.monotonic()
+        with pytest.raises(LinkTimeout):
+            t.request(b"H")
+        assert 0.09 < time.monotonic() - t0 < 0.3
+        assert not t.is_open
+        with pytest.raises(RobotDisconnected):
+            t.request(b"H")
+
+
+def test_tcp_transport_rejects_an_oversized_reply():
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        t = TcpTransport("127.0.0.1", srv.getsockname()[1], timeout_s=0.5)
+        t.open()
+        conn, _ = srv.accept()
+        with conn:
+            conn.sendall(b"h,1,2\n")  # stale: must be drained, not taken for the reply
+            time.sleep(0.05)
+
+            def answer():
+                conn.recv(100)
+                conn.sendall(b"h," + b"9" * 300 + b"\nh,3,4\n")
+
+            th = threading.Thread(target=answer)
+            th.start()
+            with pytest.raises(ProtocolError):
+                t.request(b"H")
+            th.join()
+            threading.Thread(target=lambda: (conn.recv(100), conn.sendall(b"h,5,6\n"))).start()
+            assert parse_reply(t.request(b"H"), "h") == (5, 6)
+        t.close()
+
+
+# -- the simulator's protocol server, in-process ---------------------------------------------
+class _Line:
+    """A raw protocol client."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=1.0)
+        self.buf = b""
+
+    def ask(self, line: bytes) -> bytes:
+        self.sock.sendall(line)
+        while b"\n" not in self.buf:
+            data = self.sock.recv(4096)
+            if not data:
+                raise ConnectionError("closed")
+            self.buf += data
+        reply, _, self.buf = self.buf.partition(b"\n")
+        return reply + b"\n"
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def sim_server():
+    from sim_robot.protocol_server import serve_in_thread
+    from sim_robot.sim import Simulator
+
+    sim = Simulator(deadman_s=None, max_accel_mm_s2=math.inf)  # only the server's deadman
+    server = serve_in_thread(sim, "127.0.0.1", 0)
+    try:
+        yield sim, server
+    finally:
+        server.close()
+
+
+def test_protocol_server_commands(sim_server):
+    sim, server = sim_server
+    assert server.port > 0
+    c = _Line(server.port)
+    try:
+        assert parse_reply(c.ask(b"B\n"), "b") == (1, -1)
+        assert c.ask(encode_set_speed(295, -100)) == b"d\n"
+        assert sim.command() == pytest.approx((295 * 0.6781, -100 * 0.6781))
+        sim.step(0.1)
+        assert parse_reply(c.ask(b"E\r\n"), "e") == (295, -100)
+        left, right = parse_reply(c.ask(b"H\n"), "h")
+        assert left == pytest.approx(295 * 10, abs=2) and right == pytest.approx(-100 * 10, abs=2)
+        assert c.ask(b"G,100,-7\n") == b"g\n"
+        assert parse_reply(c.ask(b"H\n"), "h") == (100, -7)
+        assert len(parse_reply(c.ask(b"N\n"), "n")) == 8
+        assert len(parse_reply(c.ask(b"V\n"), "v")) == 3
+        assert c.ask(b"D,5000,-5000\n") == b"d\n"  # clamped (server 1500, sim 1474 units)
+        assert sim.command()[0] == pytest.approx(1474 * 0.6781)
+        assert c.ask(b"X\n") == b"z,unknown_command\n"
+        assert c.ask(b"D,1\n") == b"z,bad_args\n"
+        assert c.ask(b"D," + b"1" * 300 + b"\n") == b"z,line_too_long\n"
+        assert c.ask(b"\xff\x00garbage\n").startswith(b"z,")
+        assert c.ask(b"D,0,0\n") == b"d\n"  # still serving
+    finally:
+        c.close()
+
+
+def test_protocol_server_deadman_stops_within_300ms(sim_server):
+    sim, server = sim_server
+    c = _Line(server.port)
+    try:
+        c.ask(b"D,442,442\n")
+        t_last = time.monotonic()
+        assert sim.command() != (0.0, 0.0)
+        assert wait_for(lambda: sim.command() == (0.0, 0.0), 1.0, interval=0.002)
+        elapsed = time.monotonic() - t_last
+        assert 0.24 <= elapsed <= 0.3, elapsed
+        assert server.deadman_trips == 1
+        # keep-alives (E) hold the command: no trip while the controller talks
+        c.ask(b"D,442,442\n")
+        for _ in range(30):
+            c.ask(b"E\n")
+            time.sleep(0.02)
+        assert sim.command() != (0.0, 0.0)
+        assert server.deadman_trips == 1
+    finally:
+        c.close()
+
+
+def test_protocol_server_stops_on_disconnect_and_takeover(sim_server):
+    sim, server = sim_server
+    c1 = _Line(server.port)
+    c1.ask(b"D,300,300\n")
+    c1.close()
+    assert wait_for(lambda: sim.command() == (0.0, 0.0), 0.1, interval=0.002)
+    c1 = _Line(server.port)
+    c1.ask(b"D,300,300\n")
+    c2 = _Line(server.port)  # a new controller takes over: c1 closed, wheels stopped
+    try:
+        assert wait_for(lambda: sim.command() == (0.0, 0.0), 0.2, interval=0.002)
+        with pytest.raises((ConnectionError, OSError)):
+            for _ in range(3):
+                c1.ask(b"E\n")
+        assert c2.ask(b"D,300,300\n") == b"d\n"
+        assert sim.command()[0] > 0
+    finally:
+        c1.close()
+        c2.close()
+
+
+def test_backend_against_protocol_server_in_process():
+    from sim_robot.protocol_server import serve_in_thread
+    from sim_robot.sim import Simulator
+
+    sim = Simulator()
+    stop = threading.Event()
+
+    def physics():
+        t = time.monotonic()
+        sim.step(0.0, now=t)
+        while not stop.wait(0.005):
+            now = time.monotonic()
+            sim.step(now - t, now=now)
+            t = now
+
+    th = threading.Thread(target=physics, daemon=True)
+    th.start()
+    server = serve_in_thread(sim)
+    b = Khepera4Backend(f"tcp://127.0.0.1:{server.port}")
+    try:
+        b.connect()
+        b.activate()
+        _drive(b, 400.0, 400.0, lambda s: s.x >= 300.0, timeout=3.0)
+        s = _wait_stopped(b)
+        tx, ty, _ = sim.truth()
+        assert s.x == pytest.approx(tx, rel=0.01) and abs(s.y - ty) < 1.0
+    finally:
+        b.close()
+        server.close()
+        stop.set()
+        th.join(1.0)
+
+
+# -- the real sim_robot process ---------------------------------------------------------------
+@pytest.fixture
+def sim_process():
+    zport, pport = free_port(), free_port()
+    prefix = f"kh4t{zport}"
+    with start_sim_robot(zport, ["--protocol-port", str(pport), "--prefix", prefix]) as proc:
+        assert f"protocol tcp 127.0.0.1:{pport}" in proc.ready_match.string
+        with zenoh_session(zport) as session:
+            yield proc, session, prefix, pport
+
+
+@pytest.mark.integration
+def test_drive_one_metre_against_sim_robot_process(sim_process, make_backend):
+    proc, session, prefix, pport = sim_process
+    start = query_json(session, f"{prefix}/sim/pose")
+    b = make_backend(f"tcp://127.0.0.1:{pport}")
+    b.connect()
+    b.activate()
+    _drive(b, 600.0, 600.0, lambda s: s.x >= 1000.0, timeout=5.0)
+    s = _wait_stopped(b, timeout=4.0)
+    truth = query_json(session, f"{prefix}/sim/pose")
+    driven = math.hypot(truth["x"] - start["x"], truth["y"] - start["y"])
+    assert driven > 1000.0
+    assert math.hypot(s.x, s.y) == pytest.approx(driven, rel=0.01)
+    assert abs(s.theta - (truth["theta"] - start["theta"])) < 0.01
+    b.close()
+    assert proc.poll() is None
+
+
+@pytest.mark.integration
+def test_deadman_and_disconnect_against_sim_robot_process(sim_process):
+    proc, session, prefix, pport = sim_process
+    c = _Line(pport)
+    try:
+        assert c.ask(b"D,442,442\n") == b"d\n"  # 300 mm/s, then silence
+        time.sleep(0.6)
+        p1 = query_json(session, f"{prefix}/sim/pose")
+        time.sleep(0.2)
+        p2 = query_json(session, f"{prefix}/sim/pose")
+        assert 0.0 < p1["x"] < 0.3 * 300.0  # moved, then stopped by the deadman
+        assert p2["x"] == pytest.approx(p1["x"], abs=1e-6)
+        assert c.ask(b"E\n") == b"e,0,0\n"
+        assert c.ask(b"D,442,442\n") == b"d\n"
+        time.sleep(0.1)
+    finally:
+        c.close()
+    time.sleep(0.3)
+    p3 = query_json(session, f"{prefix}/sim/pose")
+    time.sleep(0.15)
+    p4 = query_json(session, f"{prefix}/sim/pose")
+    assert p4["x"] == pytest.approx(p3["x"], abs=1e-6)  # stopped on disconnect

@@ -323,6 +323,11 @@ class Khepera4Backend(RobotInterface):
                     self._transport.close()
                     self._lost(RobotDisconnected(f"{self._consecutive_errors} bad replies in a row: {exc}"))
                     continue
+            except Exception as exc:  # noqa: BLE001 - the I/O thread must survive anything
+                log.exception("khepera4: unexpected error in the I/O thread")
+                self._lost(RobotDisconnected(f"unexpected {type(exc).__name__}: {exc}"))
+                self._stop.wait(backoff)
+                continue
             next_tick += self.period_s
             delay = next_tick - time.monotonic()
             if delay < 0:

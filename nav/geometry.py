@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from shapely.geometry import LineString, Point as ShapelyPoint
+from shapely.geometry import LineString, Point as ShapelyPoint, Polygon as ShapelyPolygon
 
 from nav.segments import Arc, Line, Segment
 from nav.world import CircleObstacle, Map, PolygonObstacle
@@ -119,14 +119,6 @@ def exit_point(c: OrientedCircle | None, start: Point, goal: Point) -> Point | N
 
 
 # -- endpoints ------------------------------------------------------------------------
-def obstacle_points(ob) -> np.ndarray:
-    """Vertices of the obstacle's convex hull (polygons) as an (N, 2) array."""
-    from shapely.geometry import MultiPoint
-
-    hull = MultiPoint(ob.points).convex_hull
-    return np.asarray(hull.exterior.coords[:-1], dtype=float)
-
-
 def _bearing(q: Point, p: Point, ref_dir: float) -> float:
     b = math.atan2(q[1] - p[1], q[0] - p[0]) - ref_dir
     return (b + math.pi) % TWO_PI - math.pi
@@ -253,18 +245,11 @@ def dist(p: Point, q: Point) -> float:
     return math.hypot(q[0] - p[0], q[1] - p[1])
 
 
-def side_of(p: Point, q: Point, r: Point) -> float:
-    """> 0 when r lies left of the ray p -> q."""
-    return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
-
-
 def representative_point(ob) -> Point:
+    """A point inside the obstacle (its centre for a circle)."""
     if isinstance(ob, CircleObstacle):
         return ob.center
-    c = ShapelyPoint(0, 0)
-    from shapely.geometry import Polygon
-
-    c = Polygon(ob.points).representative_point()
+    c = ShapelyPolygon(ob.points).representative_point()
     return (c.x, c.y)
 
 
@@ -279,7 +264,6 @@ __all__ = [
     "circle_step",
     "first_hit",
     "dist",
-    "side_of",
     "representative_point",
     "CircleObstacle",
     "PolygonObstacle",

@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, field
 import numpy as np
 
-from nav.errors import GoalInObstacle, NoPath, OutOfBounds, PlanningError, StartInCollision, UnknownPlanner
+from nav.errors import GoalInObstacle, OutOfBounds, PlanningError, StartInCollision, UnknownPlanner
 from nav.planners.base import DangerCircle, FreeSegment, Planner, RawPlan
 from nav.robot import KHEPERA_IV, Robot
 from nav.segments import Segment, path_length, sample

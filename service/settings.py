@@ -86,11 +86,20 @@ class Settings(BaseSettings):
     accel_mm_s2: float = Field(300.0, gt=0, le=1000, description="reference acceleration limit")
     default_tolerance_mm: float = Field(20.0, gt=0)
     default_margin_mm: float = Field(10.0, ge=0, le=500, description="planning margin added to the robot radius")
+    latency_compensation: bool = Field(
+        True, description="predict the odometry pose forward by its age before computing the command"
+    )
+    normalise_gains: bool = Field(
+        True, description="scale the SMC's k0 to the mission's cruise speed (see MissionManager._controller)"
+    )
     diverge_mm: float = Field(150.0, gt=0, description="lateral error that fails a mission (tracking_diverged)")
     goal_timeout_s: float = Field(
         20.0, gt=0, description="time allowed after the reference has ended to settle at the goal"
     )
     trace_hz: float = Field(10.0, gt=0, le=200, description="rate of the stored mission trace")
+    switch_interval_ms: float = Field(
+        0.5, gt=0, le=100, description="Python thread switch interval (the control thread's GIL latency)"
+    )
     state_hz: float = Field(5.0, ge=2, le=50, description="rate of mission/state publications while running")
 
     # -- map limits ------------------------------------------------------------------------
@@ -195,6 +204,10 @@ _FLAGS: list[tuple[str, str, dict]] = [
     ("--accel", "accel_mm_s2", {"type": float, "metavar": "MM_S2", "help": "reference acceleration (300)"}),
     ("--tolerance", "default_tolerance_mm", {"type": float, "metavar": "MM", "help": "default goal tolerance (20)"}),
     ("--margin", "default_margin_mm", {"type": float, "metavar": "MM", "help": "default planning margin (10)"}),
+    ("--no-latency-compensation", "latency_compensation",
+     {"action": "store_const", "const": False, "help": "use odometry poses as they are (no prediction)"}),
+    ("--fixed-gains", "normalise_gains",
+     {"action": "store_const", "const": False, "help": "use the SMC's default k0 at every speed"}),
     ("--diverge-mm", "diverge_mm", {"type": float, "metavar": "MM", "help": "lateral error bound (150)"}),
     ("--goal-timeout-s", "goal_timeout_s", {"type": float, "metavar": "S", "help": "settling time allowed (20)"}),
     ("--trace-hz", "trace_hz", {"type": float, "metavar": "HZ", "help": "stored trace rate (10)"}),
@@ -218,8 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, dest, kw in _FLAGS:
         p.add_argument(flag, dest=dest, default=argparse.SUPPRESS, **kw)
     add_zenoh_args(p)
-    p.set_defaults(listen=argparse.SUPPRESS, connect=argparse.SUPPRESS, prefix=argparse.SUPPRESS,
-                   zenoh_config=argparse.SUPPRESS)
+    for action in p._actions:  # the zenoh flags too: "not given" lets the environment apply
+        if action.dest in ("listen", "connect", "prefix", "zenoh_config"):
+            action.default = argparse.SUPPRESS
     return p
 
 

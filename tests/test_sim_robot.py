@@ -27,7 +27,6 @@ from tests.procs import (
     query_json,
     sim_robot_cmd,
     start_sim_robot,
-    wait_for,
     zenoh_session,
 )
 

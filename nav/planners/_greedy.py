@@ -27,7 +27,6 @@ Units: mm.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np  # noqa: F401  (hull arrays)
 

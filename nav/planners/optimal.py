@@ -15,42 +15,54 @@ Method: a tangent visibility graph searched with A*, lazily.
   the free part of the circle it lies on, up to any departure tangent point, then run straight
   along the common tangent to another circle (4 kinds, outer/inner, fixed by the two
   orientations) or to the goal.
-- The free part of each circle (angular intervals outside every other grown obstacle and inside
-  the shrunk bounds) is computed once per circle, when first needed, from the breakpoints where
-  the circle crosses other grown boundaries, so an arc is checked by two interval look-ups.
+- The free part of every circle (runs of angle outside every other grown obstacle and inside
+  the shrunk bounds) is computed once per map, vectorised over all circles: breakpoints where a
+  circle crosses another grown boundary (other circles, vertex disks, offset edges, bounds, its
+  own normal wedge), then a membership test at the middle of every sub-interval. An arc is then
+  valid when its two ends lie in the same free run, in the right order.
 - The tangents leaving a (circle, orientation) are computed for all circles at once with numpy
-  and cached per map; tangent points outside a vertex's normal wedge (those entering the
-  polygon) are pruned at once. A tangent segment is collision checked only when A* pops it (the
-  successors of a node are kept as one sorted bundle in the heap), in vectorised batches
-  (STRtree bounding-box filter, then exact segment-to-circle and segment-to-edge distances), and
-  the verdict is cached for later queries on the same map.
-- The heuristic is the Euclidean distance to the goal (consistent), so the first goal reached
-  is the shortest path. The search is complete: when the open list runs dry no path exists in
-  the free space and :class:`NoPath` (``unreachable``) is raised.
+  when the node is first expanded, and cached per map; tangent points outside a vertex's normal
+  wedge (those entering the polygon) are pruned at once. A tangent segment is collision checked
+  only when A* pops it (the successors of a node are one sorted bundle in the heap), in
+  vectorised batches (STRtree bounding-box filter or all pairs on small maps, checked in stages
+  along the segment, then exact segment-to-circle and segment-to-edge distances); the verdict
+  is cached for later queries on the same map.
+- The heuristic is the Euclidean distance to the goal (consistent), so the first goal settled
+  is the shortest path. An arrival on a circle that an earlier one reaches along the arc at no
+  more cost is not expanded (dominance).
+- Complete: when the open list runs dry no path exists and :class:`NoPath` (``unreachable``) is
+  raised. When the forward search takes long, a second A* from the goal to the start runs in
+  turn with it; the first to finish answers (both are exact), so a goal or start shut in a
+  small pocket is reported unreachable without exploring the whole map.
 
-Per-map preprocessing is cached per Map object (maps are immutable), keyed also by the grown
-radius, so repeated queries on one map are fast.
+Per-map preprocessing is cached per Map object (maps are immutable; a few dozen maps are kept,
+least recently used first out), keyed also by the grown radius.
 
 Margins.
-- Start or goal inside the margin zone (their clearance to the true obstacles or the bounds is
-  between 0 and delta): the planner uses, for the whole query, the largest margin <= delta for
-  which both are free, i.e. ``min(delta, clearance(start), clearance(goal))``, so it still plans
-  (the path then keeps that smaller margin everywhere).
+- Start or goal inside the margin zone (clearance to the true obstacles or the bounds between 0
+  and delta): the planner uses, for the whole query, the largest margin <= delta for which both
+  are free, ``min(delta, clearance(start), clearance(goal))``, so it still plans (the path then
+  keeps that smaller margin everywhere). ``notes["margin_mm"]`` tells the margin used.
 - The validated polyline samples arcs with chords of at most 5 mm, which cut inside an arc of
-  radius ``rho`` by up to ``rho - sqrt(rho^2 - 2.5^2)``. So the margin actually used is at
-  least ``sqrt(R_r^2 + 2.5^2) - R_r + 1e-4`` (about 0.044 mm for the Khepera IV) so that the
-  sampled polyline never touches a true obstacle even with delta = 0 (unless start or goal is
-  closer than that to an obstacle, in which case the previous rule wins).
+  radius ``rho`` by up to ``rho - sqrt(rho^2 - 2.5^2)``. So the margin used is never below
+  ``m_min = sqrt(R_r^2 + 2.5^2) - R_r + 1e-4`` (about 0.045 mm for the Khepera IV), so that the
+  sampled polyline never touches a true obstacle, even with delta = 0. A start (goal) closer
+  than ``m_min`` to an obstacle (touching it, say) first steps straight away from the nearest
+  obstacle to clearance ``m_min`` (a Line of at most 0.05 mm); if that step is pinched by
+  another obstacle the smaller margin is used as above.
 
 Collision checks use a tolerance of about 1e-9 of the map's coordinate scale, so tangency
-counts as free; geometry is exact (the tolerance is far below the extra margin above). Units: mm.
+counts as free; geometry is exact (the tolerance is far below the extra margin above).
+``start == goal`` gives an empty path. Units: mm.
 """
 
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 import weakref
+from collections import OrderedDict
 
 import numpy as np
 import shapely
@@ -67,6 +79,14 @@ TWO_PI = 2.0 * math.pi
 _CHORD_MM = 5.0
 #: rows collision-checked together when A* pops an unchecked tangent
 _BATCH = 48
+#: first stage of the staged segment check (mm)
+_STAGE_MM = 700.0
+#: below this many (segment, primitive) pairs, test them all instead of querying the index
+_BRUTE_PAIRS = 3000
+#: heap pops of the forward search alone before the backward search joins in
+_SOLO_POPS = 600
+#: cached tangent rows per map and margin before the cache is reset (about 80 bytes each)
+_MAX_TABLE_ROWS = 2_000_000
 
 
 # --------------------------------------------------------------------------------------
@@ -134,30 +154,39 @@ def _in_range(ang, lo, width, eps):
 # --------------------------------------------------------------------------------------
 # per-map preprocessing
 # --------------------------------------------------------------------------------------
-class _Intervals:
-    """Free angular intervals of one candidate circle: starts ``a`` and lengths ``ln`` (CCW)."""
+def _ragged(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For groups of sizes ``counts``: the group of every element and its rank in the group."""
+    counts = counts.astype(np.int64, copy=False)
+    grp = np.repeat(np.arange(len(counts)), counts)
+    starts = np.cumsum(counts) - counts
+    return grp, np.arange(len(grp)) - starts[grp]
 
-    __slots__ = ("a", "ln", "full", "eps")
 
-    def __init__(self, a: np.ndarray, ln: np.ndarray, full: bool, eps: float):
-        self.a = a
-        self.ln = ln
-        self.full = full
-        self.eps = eps
+class _FreeArcs:
+    """The free part of every candidate circle, as runs of free angle (flat arrays).
 
-    def locate(self, ang: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Interval index (-1: in none) and position along it (rad from its start)."""
-        ang = np.atleast_1d(np.asarray(ang, dtype=float))
-        if self.full:
-            return np.zeros(ang.shape, dtype=np.int64), np.mod(ang, TWO_PI)
-        if len(self.a) == 0:
-            return np.full(ang.shape, -1, dtype=np.int64), np.zeros(ang.shape)
-        t = np.mod(ang[:, None] - self.a[None, :], TWO_PI)
-        t = np.where(t >= TWO_PI - self.eps, t - TWO_PI, t)  # just before the start
-        inside = t <= self.ln[None, :] + self.eps
-        idx = np.where(inside.any(axis=1), np.argmax(inside, axis=1), -1)
-        pos = t[np.arange(len(ang)), np.maximum(idx, 0)]
-        return idx, pos
+    Per circle ``c``: sorted breakpoints ``ang[off[c]:off[c+1]]`` (the first one is 0), each the
+    start of a sub-interval whose run id is ``run[k]`` (-1 when the sub-interval lies inside a
+    grown obstacle or outside the bounds). A run is a maximal free stretch, counter-clockwise
+    from ``run_start`` over ``run_len`` radians (runs across angle 0 are merged)."""
+
+    __slots__ = ("off", "ang", "run", "run_start", "run_len", "full")
+
+    def locate(self, c: int, theta: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        """Run id (-1: none) and position in the run (rad) of angles ``theta`` on circle ``c``."""
+        a = np.mod(theta, TWO_PI)
+        o0, o1 = self.off[c], self.off[c + 1]
+        sl = self.ang[o0:o1]
+        runs = self.run[o0:o1]
+        r = runs[np.searchsorted(sl, a, side="right") - 1]
+        if (r < 0).any():  # on a boundary: take a free neighbour within eps
+            rp = runs[np.searchsorted(sl, np.mod(a + eps, TWO_PI), side="right") - 1]
+            rm = runs[np.searchsorted(sl, np.mod(a - eps, TWO_PI), side="right") - 1]
+            r = np.where(r >= 0, r, np.where(rp >= 0, rp, rm))
+        rr = np.maximum(r, 0)
+        pos = np.mod(a - self.run_start[rr], TWO_PI)
+        pos = np.where(pos > self.run_len[rr] + eps, pos - TWO_PI, pos)  # just before the start
+        return r, pos
 
 
 class _Table:
@@ -209,6 +238,7 @@ class _Base:
         sizes = np.array([len(p) for p in polys], dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if len(polys) else np.zeros(0, dtype=np.int64)
         self.poly_edges = [(int(a), int(a + n)) for a, n in zip(starts, sizes)]
+        self.poly_e0, self.poly_ne = starts.astype(np.int64), sizes
         if polys:
             a = np.concatenate(polys)
             idx = np.arange(len(a))
@@ -220,6 +250,7 @@ class _Base:
         else:
             a = b = np.zeros((0, 2))
             nxt = prv = np.zeros(0, dtype=np.int64)
+        self.eprev = prv
         e = b - a
         ln = np.hypot(e[:, 0], e[:, 1])
         self.eax, self.eay, self.ebx, self.eby = a[:, 0].copy(), a[:, 1].copy(), b[:, 0].copy(), b[:, 1].copy()
@@ -262,25 +293,41 @@ class _Base:
         xc = ax + (bx - ax) * (py - ay) / (by - ay)
         return bool(np.count_nonzero(px < xc) % 2)
 
-    def clearance(self, p: Point, robot_radius: float) -> float:
-        """Clearance (mm) of the robot disk at ``p``: to the true obstacles and the bounds."""
+    def clearance(self, p: Point, robot_radius: float) -> tuple[float, tuple[float, float]]:
+        """Clearance (mm) of the robot disk at ``p`` to the true obstacles and the bounds, and
+        the unit direction that moves ``p`` straight away from the nearest of them."""
         px, py = p
-        c = math.inf
+        best, away = math.inf, (1.0, 0.0)
         if self.n_co:
-            c = float(np.min(np.hypot(self.cox - px, self.coy - py) - self.cr))
+            dc = np.hypot(self.cox - px, self.coy - py)
+            k = int(np.argmin(dc - self.cr))
+            best = float(dc[k] - self.cr[k])
+            if dc[k] > 0:
+                away = ((px - self.cox[k]) / dc[k], (py - self.coy[k]) / dc[k])
         if self.n_e:
-            d = float(np.sqrt(np.min(_pt_seg_dist2(px, py, self.eax, self.eay, self.ebx, self.eby))))
+            ex, ey = self.ebx - self.eax, self.eby - self.eay
+            t = np.clip(((px - self.eax) * ex + (py - self.eay) * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+            qx, qy = self.eax + t * ex, self.eay + t * ey
+            de = np.hypot(px - qx, py - qy)
+            k = int(np.argmin(de))
+            d = float(de[k])
+            sign = 1.0
             for q in self.poly_tree.query(shapely.points(px, py)):
                 if self.inside_polygon(px, py, int(q)):
-                    d = -d
+                    sign = -1.0
                     break
-            c = min(c, d)
-        c -= robot_radius
+            if sign * d < best:
+                best = sign * d
+                if d > 0:
+                    away = (sign * (px - qx[k]) / d, sign * (py - qy[k]) / d)
+        best -= robot_radius
         if self.bounds is not None:
             b = self.bounds
-            c = min(c, px - b.xmin - robot_radius, b.xmax - px - robot_radius,
-                    py - b.ymin - robot_radius, b.ymax - py - robot_radius)
-        return c
+            for c, u in ((px - b.xmin, (1.0, 0.0)), (b.xmax - px, (-1.0, 0.0)),
+                         (py - b.ymin, (0.0, 1.0)), (b.ymax - py, (0.0, -1.0))):
+                if c - robot_radius < best:
+                    best, away = c - robot_radius, u
+        return best, away
 
 
 class _Prep:
@@ -344,8 +391,8 @@ class _Prep:
             )
         self.tree = STRtree(np.concatenate(boxes)) if boxes else None
         self.tables: dict[tuple[int, int], _Table] = {}
-        self.intervals: dict[int, _Intervals] = {}
-        self._uid = 0
+        self.table_rows = 0
+        self._free: _FreeArcs | None = None
 
     # -- collision checks ------------------------------------------------------------------
     def in_bounds(self, x, y):
@@ -357,21 +404,55 @@ class _Prep:
 
     def segments_free(self, x0, y0, x1, y1) -> np.ndarray:
         """Which segments stay out of every grown obstacle's interior (endpoints assumed free
-        of polygon interiors and inside the bounds)."""
+        of polygon interiors and inside the bounds).
+
+        Checked in stages along the segments (their first ``_STAGE_MM``, then three times
+        further, ...): most blocked tangents are blocked near their start, and a short piece
+        has few candidates in the spatial index."""
         x0 = np.asarray(x0, dtype=float); y0 = np.asarray(y0, dtype=float)
         x1 = np.asarray(x1, dtype=float); y1 = np.asarray(y1, dtype=float)
         K = len(x0)
         free = np.ones(K, dtype=bool)
         if self.tree is None or K == 0:
             return free
-        coords = np.empty((K, 2, 2))
-        coords[:, 0, 0] = x0; coords[:, 0, 1] = y0; coords[:, 1, 0] = x1; coords[:, 1, 1] = y1
-        deg = (x0 == x1) & (y0 == y1)
-        if deg.any():
-            coords[deg, 1, 0] += self.tol  # a point: give GEOS a tiny segment
-        si, ti = self.tree.query(shapely.linestrings(coords))
-        if len(si) == 0:
+        if K * len(self.bcx) <= _BRUTE_PAIRS:
+            return self._pieces_free(x0, y0, x1, y1)
+        dx, dy = x1 - x0, y1 - y0
+        L = np.hypot(dx, dy)
+        idx = np.arange(K)
+        t0 = np.zeros(K)
+        reach = _STAGE_MM
+        while len(idx):
+            t1 = np.minimum(1.0, reach / np.maximum(L[idx], 1e-300))
+            xa, ya = x0[idx] + t0 * dx[idx], y0[idx] + t0 * dy[idx]
+            last = t1 >= 1.0
+            xb = np.where(last, x1[idx], x0[idx] + t1 * dx[idx])
+            yb = np.where(last, y1[idx], y0[idx] + t1 * dy[idx])
+            ok = self._pieces_free(xa, ya, xb, yb)
+            free[idx[~ok]] = False
+            more = ok & ~last
+            idx, t0 = idx[more], t1[more]
+            reach *= 3.0
+        return free
+
+    def _pieces_free(self, x0, y0, x1, y1) -> np.ndarray:
+        K = len(x0)
+        free = np.ones(K, dtype=bool)
+        if self.tree is None or K == 0:
             return free
+        P = len(self.bcx)
+        if K * P <= _BRUTE_PAIRS:  # small map: every pair, no index
+            si = np.repeat(np.arange(K), P)
+            ti = np.tile(np.arange(P), K)
+        else:
+            coords = np.empty((K, 2, 2))
+            coords[:, 0, 0] = x0; coords[:, 0, 1] = y0; coords[:, 1, 0] = x1; coords[:, 1, 1] = y1
+            deg = (x0 == x1) & (y0 == y1)
+            if deg.any():
+                coords[deg, 1, 0] += self.tol  # a point: give GEOS a tiny segment
+            si, ti = self.tree.query(shapely.linestrings(coords))
+            if len(si) == 0:
+                return free
         # bounding circles first: exact for circle obstacles, a filter for edges
         d2 = _pt_seg_dist2(self.bcx[ti], self.bcy[ti], x0[si], y0[si], x1[si], y1[si])
         is_c = ti < self.n_co
@@ -388,151 +469,173 @@ class _Prep:
             free[s[close]] = False
         return free
 
-    def points_forbidden(self, px, py, co_idx, e_idx, p_idx) -> np.ndarray:
-        """Which points lie strictly inside a grown obstacle (among the given candidates) or
-        outside the shrunk bounds."""
-        tol = self.tol
-        bad = ~self.in_bounds(px, py)
-        if len(co_idx):
-            d2 = (px[:, None] - self.cox[co_idx]) ** 2 + (py[:, None] - self.coy[co_idx]) ** 2
-            r = self.cor[co_idx] - tol
-            bad |= (d2 < r * r).any(axis=1)
-        if len(e_idx):
-            d2 = _pt_seg_dist2(
-                px[:, None], py[:, None], self.eax[e_idx], self.eay[e_idx], self.ebx[e_idx], self.eby[e_idx]
-            )
-            bad |= (d2 < (self.R - tol) ** 2).any(axis=1)
-        for q in p_idx:
-            s, t = self.poly_edges[int(q)]
-            ax, ay, bx, by = self.eax[s:t], self.eay[s:t], self.ebx[s:t], self.eby[s:t]
-            X, Y = px[:, None], py[:, None]
-            straddle = (ay > Y) != (by > Y)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                xc = ax + (bx - ax) * (Y - ay) / np.where(by != ay, by - ay, 1.0)
-            inside = (np.count_nonzero(straddle & (X < xc), axis=1) % 2) == 1
-            bad |= inside
-        return bad
-
-    # -- free arcs of one circle ---------------------------------------------------------
-    def get_intervals(self, i: int) -> _Intervals:
-        iv = self.intervals.get(i)
-        if iv is not None:
-            return iv
-        cx, cy, rho = float(self.cx[i]), float(self.cy[i]), float(self.rho[i])
-        eps = float(self.eps_ang[i])
-        co_idx = np.zeros(0, dtype=np.int64)
-        e_idx = np.zeros(0, dtype=np.int64)
-        p_idx = np.zeros(0, dtype=np.int64)
-        m = rho + 2 * self.tol
-        box = shapely.box(cx - m, cy - m, cx + m, cy + m)
+    # -- free arcs of every circle -------------------------------------------------------
+    def free_arcs(self) -> _FreeArcs:
+        """Compute (once) the free runs of every candidate circle, vectorised: breakpoints where
+        a circle crosses another grown boundary, then a membership test at the middle of every
+        sub-interval."""
+        fa = self._free
+        if fa is not None:
+            return fa
+        M, R, tol = self.n, self.R, self.tol
+        cx, cy, rho = self.cx, self.cy, self.rho
+        base = self.base
+        m = rho + 2 * tol
+        boxes = shapely.box(cx - m, cy - m, cx + m, cy + m)
         if self.tree is not None:
-            cand = self.tree.query(box)
-            co_idx = cand[cand < self.n_co]
-            e_idx = cand[cand >= self.n_co] - self.n_co
-        if self.poly_tree is not None:
-            p_idx = self.poly_tree.query(box)
-        angs = [np.zeros(0)]
-        # crossings with other circles: grown circle obstacles and radius-R disks at vertices
-        ox = np.concatenate([self.cox[co_idx], self.eax[e_idx], self.ebx[e_idx]])
-        oy = np.concatenate([self.coy[co_idx], self.eay[e_idx], self.eby[e_idx]])
-        orr = np.concatenate([self.cor[co_idx], np.full(2 * len(e_idx), self.R)])
-        if len(ox):
-            dx, dy = ox - cx, oy - cy
-            d = np.hypot(dx, dy)
-            okd = d > 1e-12
-            with np.errstate(divide="ignore", invalid="ignore"):
-                cosv = (d * d + rho * rho - orr * orr) / (2.0 * d * rho)
-            okc = okd & (np.abs(cosv) < 1.0)
-            base = np.arctan2(dy[okc], dx[okc])
-            half = np.arccos(cosv[okc])
-            angs += [base + half, base - half]
-            # a vertex sitting at this circle's centre: its edges' offset lines touch the circle
-            # at their normals, where the free part starts or ends
-            same = (~okd) & (np.abs(orr - rho) <= 10 * self.tol)
-            if same.any():
-                n_co_c = len(co_idx)
-                ne = len(e_idx)
-                which = np.nonzero(same)[0]
-                which = which[which >= n_co_c]
-                ek = e_idx[(which - n_co_c) % ne] if ne else np.zeros(0, dtype=np.int64)
-                if len(ek):
-                    base_n = np.arctan2(self.eny[ek], self.enx[ek])
-                    angs += [base_n, base_n + math.pi]
-        # crossings with the offset lines of edges (both sides)
-        if len(e_idx):
-            for sgn in (1.0, -1.0):
-                axx = self.eax[e_idx] + sgn * self.R * self.enx[e_idx]
-                ayy = self.eay[e_idx] + sgn * self.R * self.eny[e_idx]
-                bxx = self.ebx[e_idx] + sgn * self.R * self.enx[e_idx]
-                byy = self.eby[e_idx] + sgn * self.R * self.eny[e_idx]
-                ex, ey = bxx - axx, byy - ayy
-                fx, fy = axx - cx, ayy - cy
-                A = ex * ex + ey * ey
-                B = 2.0 * (fx * ex + fy * ey)
-                C = fx * fx + fy * fy - rho * rho
-                disc = B * B - 4 * A * C
-                ok = (A > 0) & (disc >= 0)
-                sq = np.sqrt(np.where(ok, disc, 0.0))
-                for sg in (-1.0, 1.0):
-                    t = (-B + sg * sq) / np.where(A > 0, 2 * A, 1.0)
-                    okt = ok & (t >= -1e-9) & (t <= 1 + 1e-9)
-                    angs.append(np.arctan2(ayy[okt] + t[okt] * ey[okt] - cy, axx[okt] + t[okt] * ex[okt] - cx))
+            ci, pj = self.tree.query(boxes)
+            o = np.argsort(ci, kind="stable")
+            ci, pj = ci[o], pj[o]
+        else:
+            ci = pj = np.zeros(0, dtype=np.int64)
+        ncand = np.bincount(ci, minlength=M)
+        cand_off = np.concatenate([[0], np.cumsum(ncand)])
+        is_co = pj < self.n_co
+        cids, angs = [np.arange(M)], [np.zeros(M)]
+        # crossings with grown circle obstacles and with radius-R disks at polygon vertices
+        k = pj[is_co]
+        e = pj[~is_co] - self.n_co
+        oc = np.concatenate([ci[is_co], ci[~is_co]])
+        ox = np.concatenate([self.cox[k], self.eax[e]])
+        oy = np.concatenate([self.coy[k], self.eay[e]])
+        orr = np.concatenate([self.cor[k], np.full(len(e), R)])
+        dx, dy = ox - cx[oc], oy - cy[oc]
+        d = np.hypot(dx, dy)
+        rc = rho[oc]
+        cosv = (d * d + rc * rc - orr * orr) / np.maximum(2.0 * d * rc, 1e-300)
+        ok = (d > 1e-12) & (np.abs(cosv) < 1.0)
+        base_a = np.arctan2(dy[ok], dx[ok])
+        half = np.arccos(cosv[ok])
+        cids += [oc[ok], oc[ok]]
+        angs += [base_a + half, base_a - half]
+        # a vertex at this circle's centre: its two edges' offset lines touch the circle at
+        # their normals, where the free part starts or ends
+        same = (d <= 10 * tol) & (np.abs(orr - rc) <= 10 * tol)
+        same[: len(k)] = False
+        if same.any():
+            ee = e[same[len(k):]]
+            cc = oc[same]
+            for eid in (ee, base.eprev[ee]):
+                na = np.arctan2(self.eny[eid], self.enx[eid])
+                cids += [cc, cc]
+                angs += [na, na + math.pi]
+        # crossings with the outer offset lines of the edges
+        ce = ci[~is_co]
+        if len(e):
+            axx = self.eax[e] + R * self.enx[e]
+            ayy = self.eay[e] + R * self.eny[e]
+            ex, ey = self.ebx[e] - self.eax[e], self.eby[e] - self.eay[e]
+            fx, fy = axx - cx[ce], ayy - cy[ce]
+            A = ex * ex + ey * ey
+            B = 2.0 * (fx * ex + fy * ey)
+            C = fx * fx + fy * fy - rho[ce] ** 2
+            disc = B * B - 4 * A * C
+            okd = disc >= 0
+            sq = np.sqrt(np.where(okd, disc, 0.0))
+            for sg in (-1.0, 1.0):
+                t = (-B + sg * sq) / (2 * A)
+                okt = okd & (t >= -1e-9) & (t <= 1 + 1e-9)
+                cids.append(ce[okt])
+                angs.append(np.arctan2(fy[okt] + t[okt] * ey[okt], fx[okt] + t[okt] * ex[okt]))
         # crossings with the shrunk bounds
         if self.bounds is not None:
             x0, y0, x1, y1 = self.bounds
             for X in (x0, x1):
                 v = (X - cx) / rho
-                if abs(v) < 1.0:
-                    a = math.acos(v)
-                    angs.append(np.array([a, -a]))
+                okv = np.abs(v) < 1.0
+                a = np.arccos(v[okv])
+                cids += [np.nonzero(okv)[0]] * 2
+                angs += [a, -a]
             for Y in (y0, y1):
                 v = (Y - cy) / rho
-                if abs(v) < 1.0:
-                    a = math.asin(v)
-                    angs.append(np.array([a, math.pi - a]))
+                okv = np.abs(v) < 1.0
+                a = np.arcsin(v[okv])
+                cids += [np.nonzero(okv)[0]] * 2
+                angs += [a, math.pi - a]
         # a vertex circle's own normal wedge
-        if self.width[i] < TWO_PI:
-            angs.append(np.array([self.lo[i], self.lo[i] + self.width[i]]))
-        br = np.unique(np.mod(np.concatenate(angs), TWO_PI))
-        if len(br) == 0:
-            mids = np.array([0.0])
-        else:
-            nxt = np.append(br[1:], br[0] + TWO_PI)
-            mids = 0.5 * (br + nxt)
-        bad = self.points_forbidden(cx + rho * np.cos(mids), cy + rho * np.sin(mids), co_idx, e_idx, p_idx)
-        if len(br) == 0 or not bad.any():
-            res = _Intervals(np.zeros(1), np.array([TWO_PI]), not bad.any(), eps)
-            if bad.any():
-                res = _Intervals(np.zeros(0), np.zeros(0), False, eps)
-        else:
-            # rotate so that the first sub-interval follows a blocked one, then merge free runs
-            nb = len(br)
-            k0 = int(np.argmax(bad))  # a blocked sub-interval
-            starts, lens = [], []
-            cur_a, cur_l = None, 0.0
-            for step in range(1, nb + 1):
-                k = (k0 + step) % nb
-                a = br[k]
-                ln = (br[(k + 1) % nb] - a) % TWO_PI if nb > 1 else TWO_PI
-                if not bad[k]:
-                    if cur_a is None:
-                        cur_a, cur_l = a, ln
-                    else:
-                        cur_l += ln
-                elif cur_a is not None:
-                    starts.append(cur_a); lens.append(cur_l)
-                    cur_a = None
-            if cur_a is not None:
-                starts.append(cur_a); lens.append(cur_l)
-            res = _Intervals(np.array(starts), np.array(lens), False, eps)
-        self.intervals[i] = res
-        return res
+        wv = np.nonzero(self.width < TWO_PI)[0]
+        cids += [wv, wv]
+        angs += [self.lo[wv], self.lo[wv] + self.width[wv]]
+
+        cid = np.concatenate(cids).astype(np.int64)
+        ang = np.mod(np.concatenate(angs), TWO_PI)
+        ang = np.where(ang >= TWO_PI, 0.0, ang)
+        o = np.lexsort((ang, cid))
+        cid, ang = cid[o], ang[o]
+        keep = np.ones(len(cid), dtype=bool)
+        keep[1:] = (cid[1:] != cid[:-1]) | (ang[1:] - ang[:-1] > 1e-12)
+        cid, ang = cid[keep], ang[keep]
+        Q = len(cid)
+        cnt = np.bincount(cid, minlength=M)
+        off = np.concatenate([[0], np.cumsum(cnt)])
+        nxt = np.empty(Q)
+        nxt[:-1] = ang[1:]
+        last = off[1:] - 1
+        nxt[last] = TWO_PI  # the first breakpoint of every circle is 0
+        mid = 0.5 * (ang + nxt)
+        px = cx[cid] + rho[cid] * np.cos(mid)
+        py = cy[cid] + rho[cid] * np.sin(mid)
+
+        # membership of the mid-points: inside a grown obstacle (distance) ...
+        bad = ~self.in_bounds(px, py)
+        grp, within = _ragged(ncand[cid])
+        prim = pj[cand_off[cid[grp]] + within]
+        isc = prim < self.n_co
+        g1, k1 = grp[isc], prim[isc]
+        rr = self.cor[k1] - tol
+        hit1 = (px[g1] - self.cox[k1]) ** 2 + (py[g1] - self.coy[k1]) ** 2 < rr * rr
+        g2, k2 = grp[~isc], prim[~isc] - self.n_co
+        hit2 = _pt_seg_dist2(px[g2], py[g2], self.eax[k2], self.eay[k2], self.ebx[k2], self.eby[k2]) < (R - tol) ** 2
+        bad[g1[hit1]] = True
+        bad[g2[hit2]] = True
+        # ... or inside a polygon (crossing number over the polygon's edges)
+        if self.poly_tree is not None:
+            pc, pp = self.poly_tree.query(boxes)
+            o = np.argsort(pc, kind="stable")
+            pc, pp = pc[o], pp[o]
+            npc = np.bincount(pc, minlength=M)
+            poff = np.concatenate([[0], np.cumsum(npc)])
+            gq, w = _ragged(npc[cid])
+            poly = pp[poff[cid[gq]] + w]
+            g3, w3 = _ragged(base.poly_ne[poly])
+            edge = base.poly_e0[poly[g3]] + w3
+            q3 = gq[g3]
+            X, Y = px[q3], py[q3]
+            ay, by = self.eay[edge], self.eby[edge]
+            ax, bx = self.eax[edge], self.ebx[edge]
+            strad = (ay > Y) != (by > Y)
+            xc = ax + (bx - ax) * (Y - ay) / np.where(strad, by - ay, 1.0)
+            crossing = strad & (X < xc)
+            par = np.bincount(g3[crossing], minlength=len(gq)) % 2 == 1
+            bad[gq[par]] = True
+
+        # free runs
+        free = ~bad
+        first = off[:-1]
+        prev_free = np.empty(Q, dtype=bool)
+        prev_free[1:] = free[:-1]
+        prev_free[first] = False
+        start = free & ~prev_free
+        run = np.cumsum(start) - 1
+        run[~free] = -1
+        run_start = ang[start]
+        sub = nxt - ang
+        run_len = np.bincount(run[free], weights=sub[free], minlength=len(run_start))
+        nbad = np.bincount(cid, weights=bad.astype(float), minlength=M)
+        full = nbad == 0
+        wrap = free[first] & free[last] & ~full
+        if wrap.any():
+            rf, rl = run[first[wrap]], run[last[wrap]]
+            run_len[rl] += run_len[rf]
+            remap = np.arange(len(run_start))
+            remap[rf] = rl
+            run[free] = remap[run[free]]
+        fa = _FreeArcs()
+        fa.off, fa.ang, fa.run, fa.run_start, fa.run_len, fa.full = off, ang, run, run_start, run_len, full
+        self._free = fa
+        return fa
 
     # -- tangents leaving a circle -------------------------------------------------------
-    def new_uid(self) -> int:
-        self._uid += 1
-        return self._uid
-
     def get_table(self, i: int, s: int) -> _Table:
         key = (i, s)
         tb = self.tables.get(key)
@@ -552,22 +655,27 @@ class _Prep:
         ok &= _in_range(psi, self.lo[j], self.width[j], self.eps_ang[j])
         ok &= _in_range(phi, self.lo[i], self.width[i], self.eps_ang[i])
         ok &= self.in_bounds(p1x, p1y) & self.in_bounds(p2x, p2y)
-        ivs = self.get_intervals(i)
         sel = np.nonzero(ok)[0]
-        iv, pos = ivs.locate(phi[sel])
+        iv, pos = self.free_arcs().locate(i, phi[sel], float(self.eps_ang[i]))
         good = iv >= 0
         sel, iv, pos = sel[good], iv[good], pos[good]
         tb = _Table(
-            self.new_uid(), j[sel], s2[sel], phi[sel], psi[sel], L[sel],
+            next(_UIDS), j[sel], s2[sel], phi[sel], psi[sel], L[sel],
             p1x[sel], p1y[sel], p2x[sel], p2y[sel], iv, pos,
         )
+        if self.table_rows > _MAX_TABLE_ROWS:  # keep the memory bounded on huge maps
+            self.tables.clear()
+            self.table_rows = 0
         self.tables[key] = tb
+        self.table_rows += len(tb.j)
         return tb
 
 
 # one preprocessing per Map object (maps are immutable): the base geometry and, per grown
-# radius, the search structures
-_CACHE: dict[int, tuple[weakref.ref, _Base, dict[float, _Prep]]] = {}
+# radius, the search structures; least recently used maps leave first
+_CACHE: OrderedDict[int, tuple[weakref.ref, _Base, dict[float, _Prep]]] = OrderedDict()
+_CACHE_MAPS = 32
+_UIDS = itertools.count(1)  # table ids (thread-safe enough: next() is atomic under the GIL)
 
 
 def _get_base(world: Map) -> tuple[_Base, dict[float, _Prep]]:
@@ -576,6 +684,13 @@ def _get_base(world: Map) -> tuple[_Base, dict[float, _Prep]]:
     if entry is None or entry[0]() is not world:
         entry = (weakref.ref(world, lambda _r, wid=wid: _CACHE.pop(wid, None)), _Base(world), {})
         _CACHE[wid] = entry
+        while len(_CACHE) > _CACHE_MAPS:
+            _CACHE.popitem(last=False)
+    else:
+        try:
+            _CACHE.move_to_end(wid)
+        except KeyError:
+            pass
     return entry[1], entry[2]
 
 
@@ -603,175 +718,264 @@ class OptimalPlanner(Planner):
 
     name = "optimal"
 
-    def effective_margin(self, start: Point, goal: Point) -> float:
+    def effective_margin(self, start: Point, goal: Point) -> tuple[float, Point, Point]:
+        """The margin to plan with and the points to plan between (see the class docstring)."""
         R_r = self.robot.radius_mm
         m_min = math.sqrt(R_r * R_r + (_CHORD_MM / 2) ** 2) - R_r + 1e-4
         m = max(self.margin_mm, m_min)
         base, _ = _get_base(self.world)
-        cs = base.clearance(start, R_r)
-        if cs < 0:
-            raise StartInCollision(f"start ({start[0]:g}, {start[1]:g}) is in collision")
-        cg = base.clearance(goal, R_r)
-        if cg < 0:
-            raise GoalInObstacle(f"goal ({goal[0]:g}, {goal[1]:g}) is in collision")
+        cs, us = base.clearance(start, R_r)
+        if cs < -1e-9:
+            raise StartInCollision(f"start ({start[0]:g}, {start[1]:g}) overlaps an obstacle by {-cs:.3g} mm")
+        cg, ug = base.clearance(goal, R_r)
+        if cg < -1e-9:
+            raise GoalInObstacle(f"goal ({goal[0]:g}, {goal[1]:g}) overlaps an obstacle by {-cg:.3g} mm")
         lim = min(cs, cg)
-        if lim < m:
-            m = max(0.0, lim - 1e-7 * (1.0 + lim))
-        return m
+        if lim >= m:
+            return m, start, goal
+        m = lim - 1e-7 * (1.0 + lim)
+        if m >= m_min:
+            return m, start, goal
+        # closer than m_min to an obstacle: step straight away from it to clearance m_min
+        m = m_min
+        ends = []
+        for p, c, u in ((start, cs, us), (goal, cg, ug)):
+            if c < m:
+                step = m - c + 1e-6
+                q = (p[0] + step * u[0], p[1] + step * u[1])
+                if base.clearance(q, R_r)[0] < m:  # pinched: plan with what there is
+                    return max(lim - 1e-7 * (1.0 + lim), 0.0), start, goal
+                p = q
+            ends.append(p)
+        return m, ends[0], ends[1]
 
     def compute(self, start: Point, goal: Point) -> RawPlan:
         start = (float(start[0]), float(start[1]))
         goal = (float(goal[0]), float(goal[1]))
-        margin = self.effective_margin(start, goal)
-        R = self.robot.radius_mm + margin
+        margin, s0, g0 = self.effective_margin(start, goal)
         notes = {"margin_mm": margin}
         if start == goal:
             return RawPlan(segments=(), notes=notes)
+        raw = self._plan(s0, g0, self.robot.radius_mm + margin, notes)
+        if s0 == start and g0 == goal:
+            return raw
+        segs = list(raw.segments)
+        if s0 != start:
+            segs.insert(0, Line(start, s0))
+        if g0 != goal:
+            segs.append(Line(g0, goal))
+        return RawPlan(segments=tuple(segs), turning_points=raw.turning_points,
+                       danger_circles=raw.danger_circles, free_segments=(), notes=notes)
+
+    def _plan(self, start: Point, goal: Point, R: float, notes: dict) -> RawPlan:
         prep = _get_prep(self.world, R)
+        if start == goal:
+            return RawPlan(segments=(), notes=notes)
         sx, sy = start
         gx, gy = goal
         if prep.segments_free(np.array([sx]), np.array([sy]), np.array([gx]), np.array([gy]))[0]:
             return RawPlan(segments=(Line(start, goal),), notes=notes)
-        return _search(prep, start, goal, notes)
+        if prep.n == 0:
+            raise NoPath("no way around the obstacles", reason="unreachable")
+        return _build(prep, start, goal, _race(prep, start, goal), notes)
 
 
-def _search(prep: _Prep, start: Point, goal: Point, notes: dict) -> RawPlan:
-    sx, sy = start
-    gx, gy = goal
-    n = prep.n
-    if n == 0:
-        raise NoPath("no way around the obstacles", reason="unreachable")
-    slack = 1e-9 * prep.scale
-    cx, cy, rho = prep.cx, prep.cy, prep.rho
+class _Search:
+    """Lazy A* from ``start`` to ``goal`` over the tangent graph of ``prep``; :meth:`step` runs
+    a number of pops and returns the chain of arcs once the goal is settled."""
 
-    # tangents from every (circle, orientation) to the goal, for this query
-    # index: 2 * i + (0 for s = +1, 1 for s = -1)
-    ci = np.repeat(np.arange(n), 2)
-    cs = np.tile(np.array([1, -1]), n)
-    ok, gL, gp1x, gp1y, _, _, gux, guy = _tangents(cx[ci], cy[ci], cs * rho[ci], gx, gy, 0.0, slack)
-    gphi = np.arctan2(-cs * gux, cs * guy)
-    ok &= _in_range(gphi, prep.lo[ci], prep.width[ci], prep.eps_ang[ci]) & prep.in_bounds(gp1x, gp1y)
-    g_ok = ok
-    g_status = np.zeros(2 * n, dtype=np.int8)
+    def __init__(self, prep: _Prep, start: Point, goal: Point):
+        self.prep = prep
+        self.start, self.goal = start, goal
+        sx, sy = start
+        self.gx, self.gy = gx, gy = goal
+        n = prep.n
+        slack = 1e-9 * prep.scale
+        cx, cy, rho = prep.cx, prep.cy, prep.rho
+        # tangents from every (circle, orientation) to the goal; index 2 i + (0: ccw, 1: cw)
+        ci = np.repeat(np.arange(n), 2)
+        cs = np.tile(np.array([1, -1]), n)
+        ok, self.gL, self.gp1x, self.gp1y, _, _, gux, guy = _tangents(
+            cx[ci], cy[ci], cs * rho[ci], gx, gy, 0.0, slack
+        )
+        self.gphi = np.arctan2(-cs * gux, cs * guy)
+        ok &= _in_range(self.gphi, prep.lo[ci], prep.width[ci], prep.eps_ang[ci])
+        self.g_ok = ok & prep.in_bounds(self.gp1x, self.gp1y)
+        self.g_status = np.zeros(2 * n, dtype=np.int8)
+        # tangents from the start to every circle
+        j = np.concatenate([np.arange(n), np.arange(n)])
+        s2 = np.concatenate([np.ones(n, dtype=np.int64), -np.ones(n, dtype=np.int64)])
+        ok, L, _, _, p2x, p2y, ux, uy = _tangents(sx, sy, 0.0, cx[j], cy[j], s2 * rho[j], slack)
+        psi = np.arctan2(-s2 * ux, s2 * uy)
+        ok &= _in_range(psi, prep.lo[j], prep.width[j], prep.eps_ang[j]) & prep.in_bounds(p2x, p2y)
+        sel = np.nonzero(ok)[0]
+        z = np.zeros(len(sel))
+        st = _Table(0, j[sel], s2[sel], z, psi[sel], L[sel], z + sx, z + sy, p2x[sel], p2y[sel],
+                    np.zeros(len(sel), dtype=np.int64), z)
+        self.heap: list = []
+        self.counter = 0
+        # bundle: [table, order, f, g, arc sweep, ptr, src_key, src circle, src orientation]
+        self.bundles: list[list] = []
+        self.goal_entries: list[tuple] = []
+        self.closed: dict = {}
+        self.arrivals: dict[tuple[int, int], list] = {}
+        self.fa = prep.free_arcs()
+        self.expansions = 0
+        self.done = False
+        self._push_bundle(st, np.arange(len(st.j)), st.L.copy(), np.zeros(len(st.j)), None, -1, 0)
 
-    # tangents from the start to every circle
-    j = np.concatenate([np.arange(n), np.arange(n)])
-    s2 = np.concatenate([np.ones(n, dtype=np.int64), -np.ones(n, dtype=np.int64)])
-    ok, L, _, _, p2x, p2y, ux, uy = _tangents(sx, sy, 0.0, cx[j], cy[j], s2 * rho[j], slack)
-    psi = np.arctan2(-s2 * ux, s2 * uy)
-    ok &= _in_range(psi, prep.lo[j], prep.width[j], prep.eps_ang[j]) & prep.in_bounds(p2x, p2y)
-    sel = np.nonzero(ok)[0]
-    z = np.zeros(len(sel))
-    st = _Table(0, j[sel], s2[sel], z, psi[sel], L[sel], z + sx, z + sy, p2x[sel], p2y[sel],
-                np.zeros(len(sel), dtype=np.int64), z)
-
-    heap: list = []
-    counter = 0
-    # bundle: [table, order, f, arc_sweep, ptr, src_key, g, src_circle, src_s, theta]
-    bundles: list[list] = []
-    goal_entries: list[tuple] = []
-    closed: dict = {}
-
-    def push_bundle(tb: _Table, rows: np.ndarray, g_rows: np.ndarray, sweep: np.ndarray, src_key, src_i, src_s):
-        nonlocal counter
+    def _push_bundle(self, tb: _Table, rows, g_rows, sweep, src_key, src_i, src_s) -> None:
+        known = tb.status[rows] >= 0  # drop tangents already known to be blocked
+        if not known.all():
+            rows, g_rows, sweep = rows[known], g_rows[known], sweep[known]
         if len(rows) == 0:
             return
-        f = g_rows + np.hypot(tb.p2x[rows] - gx, tb.p2y[rows] - gy)
+        f = g_rows + np.hypot(tb.p2x[rows] - self.gx, tb.p2y[rows] - self.gy)
         order = np.argsort(f, kind="stable")
         b = [tb, rows[order], f[order], g_rows[order], sweep[order], 0, src_key, src_i, src_s]
-        bundles.append(b)
-        counter += 1
-        heapq.heappush(heap, (float(b[2][0]), counter, len(bundles) - 1))
+        self.bundles.append(b)
+        self.counter += 1
+        heapq.heappush(self.heap, (float(b[2][0]), self.counter, len(self.bundles) - 1))
 
-    def expand(i: int, s: int, theta: float, g: float, key) -> None:
-        nonlocal counter
-        ivs = prep.get_intervals(i)
-        iv, pos = ivs.locate(np.array([theta]))
-        if iv[0] < 0:
+    def _expand(self, i: int, s: int, theta: float, g: float, key) -> None:
+        prep, fa = self.prep, self.fa
+        eps = float(prep.eps_ang[i])
+        gi = 2 * i + (0 if s > 0 else 1)
+        run, pos = fa.locate(i, np.array([theta, self.gphi[gi]]), eps)
+        run0, t0 = int(run[0]), float(pos[0])
+        if run0 < 0:
             return
-        iv0, t0 = int(iv[0]), float(pos[0])
-        r = float(rho[i])
+        full = bool(fa.full[i])
+        r = float(prep.rho[i])
+        # dominated: an earlier arrival on this circle, same orientation and free run, reaches
+        # this one along the arc at no more cost, so everything from here is reached cheaper
+        seen = self.arrivals.setdefault((i, s), [])
+        for run1, t1, g1 in seen:
+            if run1 != run0:
+                continue
+            da = ((s * (t0 - t1)) % TWO_PI) if full else s * (t0 - t1)
+            if da >= -eps and g1 + r * max(da, 0.0) <= g + 1e-9:
+                return
+        seen.append((run0, t0, g))
+        self.expansions += 1
         tb = prep.get_table(i, s)
         if len(tb.j):
-            if ivs.full:
+            if full:
                 ang = np.mod(s * (tb.phi - theta), TWO_PI)
-                ang = np.where(ang > TWO_PI - prep.eps_ang[i], 0.0, ang)
+                ang = np.where(ang > TWO_PI - eps, 0.0, ang)
                 rows = np.arange(len(tb.j))
             else:
-                rows = np.nonzero(tb.iv == iv0)[0]
+                rows = np.nonzero(tb.iv == run0)[0]
                 ang = (tb.pos[rows] - t0) * s
-                keep = ang >= -ivs.eps
+                keep = ang >= -eps
                 rows, ang = rows[keep], np.maximum(ang[keep], 0.0)
             if len(rows):
-                push_bundle(tb, rows, g + r * ang + tb.L[rows], s * ang, key, i, s)
+                self._push_bundle(tb, rows, g + r * ang + tb.L[rows], s * ang, key, i, s)
         # towards the goal
-        gi = 2 * i + (0 if s > 0 else 1)
-        if g_ok[gi]:
-            phi = float(gphi[gi])
-            if ivs.full:
-                ang = (s * (phi - theta)) % TWO_PI
-                if ang > TWO_PI - prep.eps_ang[i]:
+        if self.g_ok[gi] and self.g_status[gi] >= 0:
+            if full:
+                ang = (s * (float(self.gphi[gi]) - theta)) % TWO_PI
+                if ang > TWO_PI - eps:
                     ang = 0.0
             else:
-                giv, gpos = ivs.locate(np.array([phi]))
-                if int(giv[0]) != iv0:
+                if int(run[1]) != run0:
                     return
-                ang = (float(gpos[0]) - t0) * s
-                if ang < -ivs.eps:
+                ang = (float(pos[1]) - t0) * s
+                if ang < -eps:
                     return
                 ang = max(ang, 0.0)
-            gg = g + r * ang + float(gL[gi])
-            goal_entries.append((key, i, s, s * ang, gi))
-            counter += 1
-            heapq.heappush(heap, (gg, counter, -len(goal_entries)))
+            self.goal_entries.append((key, i, s, s * ang, gi))
+            self.counter += 1
+            heapq.heappush(self.heap, (g + r * ang + float(self.gL[gi]), self.counter, -len(self.goal_entries)))
 
-    push_bundle(st, np.arange(len(st.j)), st.L.copy(), np.zeros(len(st.j)), None, -1, 0)
-
-    while heap:
-        f, _, bid = heapq.heappop(heap)
-        if bid < 0:
-            key, i, s, sweep, gi = goal_entries[-bid - 1]
-            if g_status[gi] == 0:
-                free = prep.segments_free(gp1x[gi:gi + 1], gp1y[gi:gi + 1], np.array([gx]), np.array([gy]))[0]
-                g_status[gi] = 1 if free else -1
-            if g_status[gi] < 0:
+    def step(self, pops: int):
+        """Run up to ``pops`` heap pops. Returns the chain of arcs ``[(circle, start angle,
+        sweep)]`` from start to goal when found, None otherwise (``done`` is set when the open
+        list is exhausted: no path)."""
+        heap, prep = self.heap, self.prep
+        heappop, heappush = heapq.heappop, heapq.heappush
+        for _ in range(pops):
+            if not heap:
+                self.done = True
+                return None
+            _, _, bid = heappop(heap)
+            if bid < 0:
+                key, i, s, sweep, gi = self.goal_entries[-bid - 1]
+                if self.g_status[gi] == 0:
+                    free = prep.segments_free(self.gp1x[gi:gi + 1], self.gp1y[gi:gi + 1],
+                                              np.array([self.gx]), np.array([self.gy]))[0]
+                    self.g_status[gi] = 1 if free else -1
+                if self.g_status[gi] < 0:
+                    continue
+                self.done = True
+                return self._chain(key, sweep)
+            b = self.bundles[bid]
+            tb, order, fs, ptr = b[0], b[1], b[2], b[5]
+            r_row = int(order[ptr])
+            status = tb.status
+            stt = status[r_row]
+            if stt == 0:
+                cand = order[ptr:ptr + _BATCH]
+                cand = cand[status[cand] == 0]
+                free = prep.segments_free(tb.p1x[cand], tb.p1y[cand], tb.p2x[cand], tb.p2y[cand])
+                status[cand] = np.where(free, 1, -1)
+                stt = status[r_row]
+            # the bundle's next row, skipping those known to be blocked
+            nxt, n_rows = ptr + 1, len(order)
+            while nxt < n_rows:
+                w = np.flatnonzero(status[order[nxt:nxt + 64]] >= 0)
+                if len(w):
+                    nxt += int(w[0])
+                    break
+                nxt += 64
+            b[5] = nxt
+            if nxt < n_rows:
+                self.counter += 1
+                heappush(heap, (float(fs[nxt]), self.counter, bid))
+            if stt < 0:
                 continue
-            return _build(prep, start, goal, closed, key, (i, s, sweep), notes)
-        b = bundles[bid]
-        tb, order, fs, gs, sw, ptr = b[0], b[1], b[2], b[3], b[4], b[5]
-        r_row = int(order[ptr])
-        b[5] = ptr + 1
-        if ptr + 1 < len(order):
-            counter += 1
-            heapq.heappush(heap, (float(fs[ptr + 1]), counter, bid))
-        key = (tb.uid, r_row)
-        if key in closed:
-            continue
-        stt = tb.status[r_row]
-        if stt == 0:
-            cand = order[ptr:ptr + _BATCH]
-            cand = cand[tb.status[cand] == 0]
-            free = prep.segments_free(tb.p1x[cand], tb.p1y[cand], tb.p2x[cand], tb.p2y[cand])
-            tb.status[cand] = np.where(free, 1, -1)
-            stt = tb.status[r_row]
-        if stt < 0:
-            continue
-        closed[key] = (b[6], b[7], b[8], float(sw[ptr]), tb, r_row)
-        expand(int(tb.j[r_row]), int(tb.s2[r_row]), float(tb.psi[r_row]), float(gs[ptr]), key)
-    raise NoPath("the goal cannot be reached in the free space", reason="unreachable")
+            key = (tb.uid, r_row)
+            if key in self.closed:
+                continue
+            self.closed[key] = (b[6], float(b[4][ptr]), tb, r_row)
+            self._expand(int(tb.j[r_row]), int(tb.s2[r_row]), float(tb.psi[r_row]), float(b[3][ptr]), key)
+        return None
+
+    def _chain(self, key, sweep) -> list[tuple[int, float, float]]:
+        arcs = []
+        while key is not None:
+            src_key, src_sweep, tb, r_row = self.closed[key]
+            # arrived on circle tb.j[r_row] at angle psi, left it after ``sweep``
+            arcs.append((int(tb.j[r_row]), float(tb.psi[r_row]), sweep))
+            key, sweep = src_key, src_sweep
+        arcs.reverse()
+        return arcs
 
 
-def _build(prep: _Prep, start: Point, goal: Point, closed: dict, key, last, notes: dict) -> RawPlan:
-    """Turn the chain of settled tangents into Line/Arc pieces joined end to end."""
-    # arcs in order: each (circle i, start angle, sweep)
-    arcs = []
-    i, s, sweep = last[0], last[1], last[2]
-    while key is not None:
-        src_key, src_i, src_s, src_sweep, tb, r_row = closed[key]
-        # arriving at circle tb.j[r_row] at angle psi; leaving it with ``sweep``
-        arcs.append((int(tb.j[r_row]), float(tb.psi[r_row]), sweep))
-        key, sweep = src_key, src_sweep
-    arcs.reverse()
+def _race(prep: _Prep, start: Point, goal: Point) -> list[tuple[int, float, float]]:
+    """Shortest chain of arcs from start to goal. A* from the start alone first; when that takes
+    long, an A* from the goal runs in turn with it: whichever ends first answers (both are
+    exact), so a goal (or start) shut in a small pocket is found unreachable quickly."""
+    fwd = _Search(prep, start, goal)
+    chain = fwd.step(_SOLO_POPS)
+    if chain is not None:
+        return chain
+    if fwd.done:
+        raise NoPath("the goal cannot be reached in the free space", reason="unreachable")
+    bwd = _Search(prep, goal, start)
+    while True:
+        for srch in (fwd, bwd):
+            chain = srch.step(64)
+            if chain is not None:
+                if srch is bwd:
+                    chain = [(c, a + sw, -sw) for c, a, sw in reversed(chain)]
+                return chain
+            if srch.done:
+                raise NoPath("the goal cannot be reached in the free space", reason="unreachable")
+
+
+def _build(prep: _Prep, start: Point, goal: Point, arcs, notes: dict) -> RawPlan:
+    """Turn a chain of arcs into Line/Arc pieces joined end to end."""
     segs: list = []
     cur = start
     turning, danger = [], []

@@ -1,0 +1,258 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+Everything with a lifetime (the Zenoh session, the HAL backend, the database, the writer and
+control threads) is created in the app's lifespan and closed after it; nothing lives in module
+globals. Request handlers reach it through ``request.app.state.ctx`` (:class:`ServiceContext`,
+see :func:`service.deps.get_ctx`).
+
+Tests may inject a HAL backend (``create_app(settings, backend=...)``) and run without Zenoh
+(``zenoh_enabled=False``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from hal.base import HalError, RobotInterface
+from hal.keys import Keys
+from service.bus import Bus
+from service.control import ControlLoop, LoopCallbacks
+from service.errors import ApiError
+from service.maps import MapRegistry
+from service.missions import MissionManager
+from service.settings import Settings
+from service.store import Store, StoreWriter
+
+__all__ = ["ServiceContext", "create_app"]
+
+log = logging.getLogger("service")
+
+VERSION = "0.1.0"
+
+
+@dataclass
+class ServiceContext:
+    settings: Settings
+    keys: Keys
+    store: Store
+    writer: StoreWriter
+    hal: RobotInterface
+    loop: ControlLoop
+    bus: Bus
+    maps: MapRegistry
+    missions: MissionManager
+    session: Any = None
+    started_at: float = field(default_factory=time.time)
+    interrupted_at_start: list[str] = field(default_factory=list)
+    hal_error: str | None = None
+    connector: Any = None
+
+
+def _json_safe(value: Any) -> Any:
+    """Non-finite floats as strings (JSON has no NaN), recursively."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _open_zenoh(settings: Settings):
+    import zenoh
+
+    from hal.zenoh_config import make_config
+
+    conf = make_config(listen=settings.listen_endpoints, connect=settings.connect_endpoints,
+                       config_file=settings.zenoh_config)
+    return zenoh.open(conf)
+
+
+def _make_backend(settings: Settings, session: Any) -> RobotInterface:
+    from hal.registry import create
+
+    if settings.hal == "sim":
+        return create("sim", session=session, prefix=settings.prefix, stale_s=settings.stale_s)
+    return create("khepera4", transport=settings.robot_url, zenoh_session=session, prefix=settings.prefix,
+                  initial_pose=tuple(settings.initial_pose))
+
+
+class _Connector:
+    """Connects the backend, retrying in the background until it works or the app stops
+    (a khepera4 agent may come up after the service)."""
+
+    def __init__(self, hal: RobotInterface, ctx_setter) -> None:
+        self.hal = hal
+        self._set_error = ctx_setter
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.connected = False
+
+    def start(self) -> None:
+        if self._try():
+            return
+        self._thread = threading.Thread(target=self._retry, name="hal-connect", daemon=True)
+        self._thread.start()
+
+    def _try(self) -> bool:
+        try:
+            self.hal.connect()
+            self.hal.activate()
+        except HalError as exc:
+            self._set_error(str(exc))
+            return False
+        self._set_error(None)
+        self.connected = True
+        return True
+
+    def _retry(self) -> None:
+        delay = 0.25
+        while not self._stop.wait(delay):
+            if self._try():
+                return
+            delay = min(delay * 2.0, 2.0)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(3.0)
+
+
+def create_app(settings: Settings | None = None, *, backend: RobotInterface | None = None,
+               zenoh_enabled: bool = True) -> FastAPI:
+    """The service's ASGI app. ``backend``: use this HAL backend instead of ``settings.hal``'s
+    (tests); ``zenoh_enabled=False``: no Zenoh session (the ``sim`` backend then needs one, so
+    give a ``backend``)."""
+    settings = settings or Settings()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        ctx = _start(settings, backend, zenoh_enabled)
+        app.state.ctx = ctx
+        try:
+            yield
+        finally:
+            _stop(ctx)
+            app.state.ctx = None
+
+    app = FastAPI(
+        title="Khepera IV navigation service",
+        version=VERSION,
+        description="Plans collision-free paths for the Khepera IV (turning point, free segments, "
+        "exact planner) and drives them with the sliding mode controller. Units: mm, mm/s, rad.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError):
+        return JSONResponse(status_code=exc.status, content={"detail": exc.detail()}, headers=exc.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        # FastAPI's own shape, made JSON-safe: the offending input may be NaN or Infinity
+        return JSONResponse(status_code=422, content={"detail": _json_safe(jsonable_encoder(exc.errors()))})
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception):  # pragma: no cover - a bug, but no stack trace out
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return JSONResponse(status_code=500, content={"detail": {
+            "code": "internal_error", "message": f"{type(exc).__name__} (see the service log)"}})
+
+    @app.middleware("http")
+    async def _limits(request: Request, call_next):
+        length = request.headers.get("content-length")
+        if length is not None:
+            try:
+                too_big = int(length) > settings.max_request_bytes
+            except ValueError:
+                too_big = False
+            if too_big:
+                return JSONResponse(status_code=413, content={"detail": {
+                    "code": "request_too_large",
+                    "message": f"request body of {length} bytes exceeds {settings.max_request_bytes}"}})
+        if settings.api_token and request.method not in ("GET", "HEAD", "OPTIONS"):
+            from service.deps import token_ok
+
+            if not token_ok(request, settings.api_token):
+                return JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"}, content={"detail": {
+                    "code": "unauthorized", "message": "missing or wrong API token (Authorization: Bearer ...)"}})
+        return await call_next(request)
+
+    from service.routers import health, maps, missions, plan, robot
+
+    for r in (health, maps, plan, missions, robot):
+        app.include_router(r.router)
+    return app
+
+
+def _start(settings: Settings, backend: RobotInterface | None, zenoh_enabled: bool) -> ServiceContext:
+    keys = Keys(settings.prefix)
+    store = Store(settings.db_path())
+    interrupted = store.mark_interrupted()
+    if interrupted:
+        log.warning("marked %d mission(s) interrupted by an earlier stop: %s", len(interrupted), interrupted)
+    session = None
+    closers: list = [store.close]
+    try:
+        if zenoh_enabled:
+            session = _open_zenoh(settings)
+            closers.append(session.close)
+        bus = Bus(session, keys)
+        closers.append(bus.close)
+        hal = backend if backend is not None else _make_backend(settings, session)
+        loop_cb = LoopCallbacks()
+        loop = ControlLoop(hal, settings.control_hz, settings.stale_s, loop_cb)
+        writer = StoreWriter(store)
+        maps = MapRegistry(store, settings.map_limits())
+        manager = MissionManager(settings, store, writer, hal, loop, bus, maps)
+        writer.on_saved = manager.on_saved
+        loop_cb.telemetry = bus.telemetry
+        loop_cb.trace = writer.trace
+        loop_cb.progress = manager.on_progress
+        loop_cb.ended = manager.on_run_ended
+        ctx = ServiceContext(settings=settings, keys=keys, store=store, writer=writer, hal=hal, loop=loop, bus=bus,
+                             maps=maps, missions=manager, session=session, interrupted_at_start=interrupted)
+
+        def set_error(msg):
+            ctx.hal_error = msg
+
+        ctx.connector = _Connector(hal, set_error)
+        ctx.connector.start()
+        loop.start()
+        return ctx
+    except BaseException:
+        for close in reversed(closers):
+            with contextlib.suppress(Exception):
+                close()
+        raise
+
+
+def _stop(ctx: ServiceContext) -> None:
+    steps = [
+        ("missions", ctx.missions.shutdown),
+        ("connector", ctx.connector.stop),
+        ("control loop", ctx.loop.stop),
+        ("hal", lambda: (ctx.hal.deactivate(), ctx.hal.close())),
+        ("writer", ctx.writer.close),
+        ("bus", ctx.bus.close),
+        ("zenoh", (lambda: ctx.session.close()) if ctx.session is not None else (lambda: None)),
+        ("store", ctx.store.close),
+    ]
+    for name, fn in steps:
+        try:
+            fn()
+        except Exception:  # noqa: BLE001 - keep shutting down
+            log.exception("shutdown: %s failed", name)

@@ -1,0 +1,344 @@
+"""The command-line client of the service: ``khepera-nav mission submit`` and ``mission report``.
+
+    khepera-nav mission submit --map FILE --goal X,Y[,THETA] [--scenario NAME] [--planner NAME]
+        [--speed MM_S] [--tolerance MM] [--preempt] [--url http://127.0.0.1:8000] [--follow] [--json]
+    khepera-nav mission report ID --plot OUT.png [--url URL]
+
+``--map`` takes a Map document, or a file of scenarios such as the paper's (then ``--scenario``
+picks one; ``--goal`` may be left out to use the scenario's first goal).
+
+Exit codes of ``submit``: 0 when the mission was accepted (without ``--follow``) or succeeded
+(with it); 3 when it failed or was canceled; 2 for unusable input (a one-line message, also for
+a request the service refused: 4xx); 4 when the service cannot be reached (or answers 503:
+robot offline); 130 when interrupted by Ctrl-C while following (the mission goes on).
+``report``: 0, 2 (unknown mission, bad arguments), 4 (unreachable).
+
+Only httpx and rich are imported here (no FastAPI), so the CLI starts quickly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from typing import Any
+
+import httpx
+
+__all__ = ["ClientError", "add_mission_parser", "follow", "main", "mission_main", "print_summary", "report_main", "submit_main"]
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+TERMINAL = ("succeeded", "failed", "canceled")
+
+EXIT_OK, EXIT_INPUT, EXIT_FAILED, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+
+
+class ClientError(Exception):
+    """A one-line failure with its exit code."""
+
+    def __init__(self, message: str, code: int = EXIT_INPUT) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+# -- helpers ------------------------------------------------------------------------------------------
+def _error_text(resp: httpx.Response) -> str:
+    try:
+        body = resp.json()
+    except ValueError:
+        return f"HTTP {resp.status_code}: {resp.text[:200]}"
+    detail = body.get("detail") if isinstance(body, dict) else body
+    if isinstance(detail, dict) and "code" in detail:
+        return f"{detail['code']}: {detail.get('message', '')}"
+    if isinstance(detail, list):  # FastAPI validation errors
+        parts = []
+        for e in detail[:3]:
+            loc = ".".join(str(x) for x in e.get("loc", []) if x != "body")
+            parts.append(f"{loc}: {e.get('msg')}" if loc else str(e.get("msg")))
+        return "invalid request: " + "; ".join(parts)
+    return f"HTTP {resp.status_code}: {detail}"
+
+
+def request(client: httpx.Client, method: str, path: str, **kw) -> Any:
+    """JSON of a 2xx answer; :class:`ClientError` otherwise (exit 4 unreachable / 503, 2 else)."""
+    try:
+        resp = client.request(method, path, **kw)
+    except httpx.TransportError as exc:
+        raise ClientError(f"cannot reach the service at {client.base_url}: {type(exc).__name__}: {exc}",
+                          EXIT_UNREACHABLE) from None
+    if resp.status_code >= 400:
+        code = EXIT_UNREACHABLE if resp.status_code in (502, 503, 504) else EXIT_INPUT
+        raise ClientError(_error_text(resp), code)
+    return resp.json()
+
+
+def parse_xy(text: str, what: str = "goal") -> tuple[float, ...]:
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        raise ClientError(f"--{what}: expected X,Y[,THETA] numbers, got {text!r}") from None
+    if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
+        raise ClientError(f"--{what}: expected X,Y[,THETA] finite numbers, got {text!r}")
+    return vals
+
+
+def load_map(path: str, scenario: str | None = None) -> tuple[dict, list | None]:
+    """(Map document, the scenario's goals or None) from a Map file or a scenarios file."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except OSError as exc:
+        raise ClientError(f"--map: cannot read {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise ClientError(f"--map: {path} is not JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ClientError(f"--map: {path} does not hold a JSON object")
+    if isinstance(doc.get("scenarios"), list):
+        names = [s.get("name") for s in doc["scenarios"] if isinstance(s, dict)]
+        if scenario is None:
+            raise ClientError(f"--map: {path} holds scenarios; pick one with --scenario ({', '.join(map(str, names))})")
+        for s in doc["scenarios"]:
+            if isinstance(s, dict) and s.get("name") == scenario:
+                return s.get("map", {}), s.get("goals")
+        raise ClientError(f"--scenario: no scenario {scenario!r} in {path} ({', '.join(map(str, names))})")
+    if scenario is not None:
+        raise ClientError(f"--scenario: {path} is a single map, not a scenarios file")
+    if isinstance(doc.get("map"), dict):
+        return doc["map"], None
+    return doc, None
+
+
+def _fmt(x: Any, unit: str = "", nd: int = 1) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, (int, float)):
+        return f"{x:.{nd}f}{(' ' + unit) if unit else ''}"
+    return str(x)
+
+
+# -- following a mission ---------------------------------------------------------------------------------
+def follow(client: httpx.Client, mission_id: str, console=None, poll_s: float = 0.2,
+           timeout_s: float | None = None) -> dict:
+    """Poll the mission with a rich progress bar (distance done / remaining, state) until it
+    ends; returns the final Mission document."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = console or Console(stderr=True)
+    doc = request(client, "GET", f"/missions/{mission_id}")
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    columns = [
+        TextColumn("[bold]{task.fields[state]:<9}"),
+        BarColumn(),
+        TextColumn("{task.fields[done]:>7} / {task.fields[length]} mm"),
+        TextColumn("remaining {task.fields[remaining]:>7} mm"),
+        TimeElapsedColumn(),
+    ]
+    with Progress(*columns, console=console, transient=False) as progress:
+        task = progress.add_task("mission", total=None, state=doc["state"], remaining="-", done="-", length="-")
+        while True:
+            prog = doc.get("progress") or {}
+            total = prog.get("path_length_mm") or (doc.get("path") or {}).get("length_mm")
+            done = prog.get("distance_done_mm") or 0.0
+            remaining = prog.get("distance_remaining_mm")
+            progress.update(task, total=total, completed=min(done, total) if total else done, state=doc["state"],
+                            remaining="-" if remaining is None else f"{remaining:.0f}", done=f"{done:.0f}",
+                            length="-" if total is None else f"{total:.0f}")
+            if doc["state"] in TERMINAL:
+                if total:
+                    progress.update(task, completed=done)
+                break
+            if deadline is not None and time.monotonic() > deadline:
+                raise ClientError(f"mission {mission_id} did not end within {timeout_s:g} s", EXIT_FAILED)
+            time.sleep(poll_s)
+            doc = request(client, "GET", f"/missions/{mission_id}")
+    return doc
+
+
+def summary_rows(doc: dict) -> list[tuple[str, str]]:
+    res = doc.get("result") or {}
+    path = doc.get("path") or {}
+    rows = [
+        ("mission", doc.get("id", "-")),
+        ("state", doc.get("state", "-")),
+        ("reached", _fmt(res.get("reached"))),
+        ("time", _fmt(res.get("time_s"), "s", 2)),
+        ("path length", _fmt(path.get("length_mm"), "mm")),
+        ("lower bound (length / speed)", _fmt(path.get("lower_bound_s"), "s", 2)),
+        ("final error", _fmt(res.get("final_error_mm"), "mm", 2)),
+        ("max lateral error", _fmt(res.get("max_lateral_error_mm"), "mm", 2)),
+        ("min clearance (driven)", _fmt(res.get("min_clearance_mm"), "mm", 2)),
+        ("planner", f"{doc.get('planner')} ({path.get('strategy') or path.get('planner') or '-'})"),
+    ]
+    err = doc.get("error")
+    if err:
+        rows.append(("error", f"{err.get('code')}: {err.get('message')}"))
+    return rows
+
+
+def print_summary(doc: dict, console=None) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    table = Table(title="Mission summary", show_header=False)
+    table.add_column("what", style="bold")
+    table.add_column("value")
+    for k, v in summary_rows(doc):
+        table.add_row(k, v)
+    console.print(table)
+
+
+# -- the subcommands ------------------------------------------------------------------------------------
+def _client(url: str, timeout: float = 10.0) -> httpx.Client:
+    return httpx.Client(base_url=url.rstrip("/"), timeout=timeout)
+
+
+def submit_main(args: argparse.Namespace) -> int:
+    """``mission submit``; returns the exit code."""
+    try:
+        map_doc, goals = load_map(args.map, getattr(args, "scenario", None))
+        if args.goal is not None:
+            g = parse_xy(args.goal)
+        elif goals:
+            g = tuple(float(v) for v in goals[0])
+        else:
+            raise ClientError("--goal X,Y is required")
+        body: dict[str, Any] = {"map": map_doc, "goal": {"x": g[0], "y": g[1]}}
+        if len(g) == 3:
+            body["goal"]["theta"] = g[2]
+        for field, value in (("planner", args.planner), ("speed_mm_s", args.speed),
+                             ("tolerance_mm", getattr(args, "tolerance", None))):
+            if value is not None:
+                body[field] = value
+        if getattr(args, "preempt", False):
+            body["preempt"] = True
+        with _client(args.url) as client:
+            doc = request(client, "POST", "/missions", json=body)
+            if not args.follow:
+                if args.json:
+                    print(json.dumps(doc))
+                else:
+                    print(f"mission {doc['id']} {doc['state']}: {args.url.rstrip('/')}/missions/{doc['id']}")
+                return EXIT_OK
+            try:
+                final = follow(client, doc["id"])
+            except KeyboardInterrupt:
+                print(f"stopped following; mission {doc['id']} goes on "
+                      f"(cancel: curl -X POST {args.url.rstrip('/')}/missions/{doc['id']}/cancel)", file=sys.stderr)
+                return EXIT_INTERRUPTED
+        if args.json:
+            print(json.dumps(final))
+        else:
+            print_summary(final)
+        return EXIT_OK if final["state"] == "succeeded" else EXIT_FAILED
+    except ClientError as exc:
+        print(f"khepera-nav mission submit: error: {exc}", file=sys.stderr)
+        return exc.code
+
+
+def fetch_report(client: httpx.Client, mission_id: str) -> tuple[dict, dict | None, dict, dict | None]:
+    """(mission, path or None, trace, map document or None)."""
+    doc = request(client, "GET", f"/missions/{mission_id}")
+    try:
+        path = request(client, "GET", f"/missions/{mission_id}/path")
+    except ClientError as exc:
+        if exc.code != EXIT_INPUT:
+            raise
+        path = None
+    trace = request(client, "GET", f"/missions/{mission_id}/trace")
+    map_doc = request(client, "GET", f"/maps/{doc['map_id']}") if doc.get("map_id") else None
+    return doc, path, trace, map_doc
+
+
+def write_report(doc: dict, path: dict | None, trace: dict, map_doc: dict | None, out_png: str) -> str:
+    from nav.plot import plot_trace
+    from nav.world import Map
+
+    world = Map.from_dict(map_doc) if map_doc else None
+    res = doc.get("result") or {}
+    title = f"Mission {doc['id']}: {doc['state']}"
+    if res:
+        title += (f" (final error {_fmt(res.get('final_error_mm'), 'mm')}, "
+                  f"min clearance {_fmt(res.get('min_clearance_mm'), 'mm')})")
+    import os
+
+    parent = os.path.dirname(os.path.abspath(out_png))
+    os.makedirs(parent, exist_ok=True)
+    return plot_trace(world, trace, out_png, path_polyline=(path or {}).get("polyline"), title=title)
+
+
+def report_main(args: argparse.Namespace) -> int:
+    """``mission report ID --plot OUT.png``; returns the exit code."""
+    try:
+        with _client(args.url) as client:
+            doc, path, trace, map_doc = fetch_report(client, args.id)
+        out = write_report(doc, path, trace, map_doc, args.plot)
+        print(f"wrote {out} (mission {doc['id']}, {doc['state']}, {len(trace.get('t', []))} trace samples)")
+        return EXIT_OK
+    except ClientError as exc:
+        print(f"khepera-nav mission report: error: {exc}", file=sys.stderr)
+        return exc.code
+    except OSError as exc:
+        print(f"khepera-nav mission report: error: cannot write {args.plot}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_INPUT
+
+
+# -- argparse wiring ---------------------------------------------------------------------------------------
+def add_mission_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``mission submit`` and ``mission report`` on an argparse ``subparsers`` object.
+    Each leaf parser sets ``func`` (``args.func(args)`` returns the exit code)."""
+    mission = subparsers.add_parser("mission", help="submit missions to the service and report on them",
+                                    description="Talk to the controller service over REST.")
+    sub = mission.add_subparsers(dest="mission_command", metavar="{submit,report}")
+    sub.required = True
+    s = sub.add_parser("submit", help="start a mission (plan from the robot's pose and drive to the goal)")
+    s.add_argument("--map", required=True, metavar="FILE", help="Map document (or scenarios file, see --scenario)")
+    s.add_argument("--goal", default=None, metavar="X,Y[,THETA]", help="goal in mm (and heading in rad)")
+    s.add_argument("--scenario", default=None, metavar="NAME", help="scenario of a scenarios file (paper.json)")
+    s.add_argument("--planner", default=None, metavar="NAME", help="auto (default), turning_point, free_segments, ...")
+    s.add_argument("--speed", type=float, default=None, metavar="MM_S", help="cruise speed (service default 200)")
+    s.add_argument("--tolerance", type=float, default=None, metavar="MM", help="goal tolerance (default 20)")
+    s.add_argument("--preempt", action="store_true", help="cancel the active mission instead of failing with 409")
+    s.add_argument("--url", default=DEFAULT_URL, help=f"service URL (default {DEFAULT_URL})")
+    s.add_argument("--follow", action="store_true", help="show progress until the mission ends, then a summary")
+    s.add_argument("--json", action="store_true", help="print the Mission document as JSON")
+    s.set_defaults(func=submit_main)
+    r = sub.add_parser("report", help="plot a mission's driven trajectory and errors")
+    r.add_argument("id", metavar="ID", help="mission id")
+    r.add_argument("--plot", required=True, metavar="OUT.png", help="image file to write")
+    r.add_argument("--url", default=DEFAULT_URL, help=f"service URL (default {DEFAULT_URL})")
+    r.set_defaults(func=report_main)
+    return mission
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:
+        self.exit(EXIT_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def mission_main(argv: list[str] | None = None) -> int:
+    """``khepera-nav mission ARGS...`` (``argv`` without the word ``mission``)."""
+    parser = _Parser(prog="khepera-nav")
+    sub = parser.add_subparsers(dest="command", metavar="mission")
+    sub.required = True
+    add_mission_parser(sub)  # nested parsers inherit _Parser (one-line errors, exit 2)
+    args = parser.parse_args(["mission", *(sys.argv[2:] if argv is None else argv)])
+    return int(args.func(args))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m service.client mission submit ...`` (the same as ``khepera-nav mission``)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["mission"]:
+        argv = argv[1:]
+    return mission_main(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

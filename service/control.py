@@ -1,0 +1,568 @@
+"""The control loop: one dedicated thread on a monotonic deadline schedule at ``control_hz``.
+
+Every tick it reads the HAL state and, while a mission runs, samples the reference at the
+mission time (:meth:`nav.tracking.Reference.sample`; the mission clock stops while paused),
+computes the tracking controller's command (:func:`nav.tracking.step`), writes the wheel speeds
+and publishes one telemetry sample. It measures its own period, work time and overruns
+(:class:`LoopStats`).
+
+Safety rules: the wheels are zeroed whenever a mission ends, is canceled, paused or stopped;
+odometry older than ``stale_s`` stops the wheels and fails the mission with ``robot_lost``; a
+failing HAL write fails it the same way. While a mission is active the loop writes a command
+every tick (the simulator's deadman is 250 ms). Idle, it writes nothing.
+
+I/O: only the HAL write, Zenoh puts (non-blocking) and queue puts; everything else (trace
+persistence, the end of a mission's bookkeeping) is handed over through callbacks that enqueue.
+
+Threads: :meth:`ControlLoop.abort`, :meth:`pause`, :meth:`resume`, :meth:`emergency_stop` may be
+called from any thread; they take the loop's lock, so a tick never writes a command after a
+stop. Units: mm, mm/s, rad, rad/s, s.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hal.base import HalError, RobotInterface, RobotState, WheelCommand
+from nav.kinematics import integrate_pose, unicycle_to_wheels, wrap_angle
+from nav.robot import KHEPERA_IV, Robot
+from nav.tracking import Controller, Reference, step
+
+__all__ = ["ControlLoop", "LoopStats", "MissionRun", "Outcome", "RunConfig"]
+
+log = logging.getLogger(__name__)
+
+
+# -- loop statistics --------------------------------------------------------------------------------
+class LoopStats:
+    """Tick periods and work times in a ring buffer (the newest ``capacity`` ticks) plus totals.
+
+    A tick is an *overrun* when its period exceeded 1.5 times the nominal period (a deadline was
+    missed); missed deadlines are skipped, not bunched.
+    """
+
+    def __init__(self, nominal_s: float, capacity: int = 1 << 16) -> None:
+        self.nominal_s = nominal_s
+        self.capacity = capacity
+        self._lock = threading.Lock()
+        self._t = np.zeros(capacity)  # monotonic start of the tick
+        self._period = np.zeros(capacity)
+        self._work = np.zeros(capacity)
+        self._n = 0
+        self.ticks = 0
+        self.overruns = 0
+        self.missed_deadlines = 0
+        self.max_period_s = 0.0
+        self.max_work_s = 0.0
+        self.started = time.monotonic()
+
+    def add(self, t: float, period: float, work: float) -> bool:
+        over = period > 1.5 * self.nominal_s
+        with self._lock:
+            i = self._n % self.capacity
+            self._t[i], self._period[i], self._work[i] = t, period, work
+            self._n += 1
+            self.ticks += 1
+            if over:
+                self.overruns += 1
+            if period > self.max_period_s:
+                self.max_period_s = period
+            if work > self.max_work_s:
+                self.max_work_s = work
+        return over
+
+    def summary(self, window_s: float | None = None) -> dict:
+        """p50/p99/max of the period and work time (ms) over the last ``window_s`` seconds (all
+        buffered ticks when None), the tick and overrun counts in that window and in total."""
+        with self._lock:
+            n = min(self._n, self.capacity)
+            t, period, work = self._t[:n].copy(), self._period[:n].copy(), self._work[:n].copy()
+            totals = {"ticks_total": self.ticks, "overruns_total": self.overruns,
+                      "missed_deadlines_total": self.missed_deadlines,
+                      "max_period_ms_total": self.max_period_s * 1e3, "max_work_ms_total": self.max_work_s * 1e3}
+        if window_s is not None and n:
+            keep = t >= time.monotonic() - window_s
+            period, work = period[keep], work[keep]
+        out: dict[str, Any] = {"nominal_period_ms": self.nominal_s * 1e3, "hz": 1.0 / self.nominal_s,
+                               "window_s": window_s, "ticks": int(len(period))}
+        if len(period):
+            p = period * 1e3
+            w = work * 1e3
+            out.update(
+                period_ms={"p50": _r(np.percentile(p, 50)), "p99": _r(np.percentile(p, 99)), "max": _r(p.max()),
+                           "mean": _r(p.mean()), "min": _r(p.min())},
+                work_ms={"p50": _r(np.percentile(w, 50)), "p99": _r(np.percentile(w, 99)), "max": _r(w.max())},
+                overruns=int(np.count_nonzero(period > 1.5 * self.nominal_s)),
+                jitter_ms={"p99_abs": _r(np.percentile(np.abs(p - self.nominal_s * 1e3), 99)),
+                           "max_abs": _r(np.abs(p - self.nominal_s * 1e3).max())},
+            )
+        else:
+            out.update(period_ms=None, work_ms=None, overruns=0, jitter_ms=None)
+        out.update(totals)
+        return out
+
+
+def _r(x: float) -> float:
+    return round(float(x), 4)
+
+
+# -- one mission's tracking --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RunConfig:
+    """Per-mission settings of the tracking run (mm, s, mm/s, rad)."""
+
+    tolerance_mm: float = 20.0
+    diverge_mm: float = 150.0
+    goal_timeout_s: float = 20.0
+    trace_period_s: float = 0.1
+    state_period_s: float = 0.2
+    stale_s: float = 0.3
+    #: the goal is reached when commanded wheel speeds fall below this (mm/s) within tolerance
+    stop_speed_mm_s: float = 5.0
+    #: ... or once the robot has stayed within tolerance this long after the reference ended
+    settle_s: float = 1.0
+    #: "stopped": measured wheel speeds below this (mm/s), or stop_wait_s after zeroing them
+    stopped_speed_mm_s: float = 2.0
+    stop_wait_s: float = 1.0
+    #: predict the pose to the tick's time from the sample's age (at most predict_max_s)
+    predict: bool = True
+    predict_max_s: float = 0.1
+    heading_tolerance_rad: float = 0.02
+    align_timeout_s: float = 10.0
+    align_rate_rad_s: float = 1.5
+
+
+@dataclass
+class Outcome:
+    """How a run ended: ``state`` succeeded/failed/canceled, an error code and message."""
+
+    state: str
+    code: str | None = None
+    message: str | None = None
+    mono: float = 0.0
+    wall: float = 0.0
+
+
+@dataclass
+class _Sample:
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ref: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    errors: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    surfaces: tuple[float, float] = (0.0, 0.0)
+    wheels: tuple[float, float] = (0.0, 0.0)
+
+
+class MissionRun:
+    """The tracking of one mission (pure computation, driven by :class:`ControlLoop`).
+
+    Phases: ``tracking`` (the reference runs; ends within tolerance of the goal and stopped),
+    ``aligning`` (turn on the spot to the goal's heading, when one was asked), ``stopping``
+    (wheels at zero until the robot is still), then an :class:`Outcome`.
+    """
+
+    def __init__(
+        self,
+        mission_id: str,
+        reference: Reference,
+        controller: Controller,
+        goal: tuple[float, float],
+        goal_theta: float | None = None,
+        config: RunConfig = RunConfig(),
+        robot: Robot = KHEPERA_IV,
+        world: Any = None,
+    ) -> None:
+        self.mission_id = mission_id
+        self.reference = reference
+        self.controller = controller
+        self.goal = (float(goal[0]), float(goal[1]))
+        self.goal_theta = goal_theta
+        self.cfg = config
+        self.robot = robot
+        self.world = world
+        self.phase = "tracking"
+        self.outcome: Outcome | None = None
+        self.t0: float | None = None  # monotonic time of the first tick
+        self.paused_since: float | None = None
+        self.paused_total = 0.0
+        self._within_since: float | None = None
+        self._phase_since = 0.0
+        # statistics (tracking phase), the driven trajectory (every tick) and the trace cadence
+        self.n = 0
+        self.max_abs_ye = 0.0
+        self.sum_ye2 = 0.0
+        self.max_abs_xe = 0.0
+        self.xy: list[tuple[float, float]] = []
+        self.last = _Sample()
+        self.progress_s = 0.0
+        self._next_trace = 0.0
+        self._next_state = 0.0
+        self.saturated_ticks = 0
+
+    # -- clock ---------------------------------------------------------------------------------
+    def mission_time(self, now: float) -> float:
+        if self.t0 is None:
+            return 0.0
+        paused = self.paused_total + (now - self.paused_since if self.paused_since is not None else 0.0)
+        return max(now - self.t0 - paused, 0.0)
+
+    @property
+    def paused(self) -> bool:
+        return self.paused_since is not None
+
+    def pause(self, now: float) -> None:
+        if self.paused_since is None:
+            self.paused_since = now
+
+    def resume(self, now: float) -> None:
+        if self.paused_since is not None:
+            self.paused_total += now - self.paused_since
+            self.paused_since = None
+            self._within_since = None
+            self._phase_since = now
+
+    # -- one tick ------------------------------------------------------------------------------
+    def tick(self, now: float, state: RobotState) -> tuple[float, float, dict]:
+        """The wheel speeds (mm/s) for this tick and the telemetry fields. May set
+        :attr:`outcome` (the caller then zeroes the wheels)."""
+        if self.t0 is None:
+            self.t0 = now
+            self._phase_since = now
+        t = self.mission_time(now)
+        self.xy.append((state.x, state.y))
+        cfg = self.cfg
+        pose = (state.x, state.y, state.theta)
+        if cfg.predict:
+            # latency compensation: the sample is ``age`` s old (the odometry and control rates
+            # are not synchronised); move it forward with its own wheel speeds (equation (1))
+            age = min(max(now - state.monotonic, 0.0), cfg.predict_max_s)
+            if age > 0.0:
+                pose = integrate_pose(state.x, state.y, state.theta, state.vl, state.vr,
+                                      self.robot.wheel_distance_mm, age)
+        ref, cmd = step(self.controller, self.reference, t, pose, (state.v, state.w))
+        vl, vr = cmd.vl, cmd.vr
+        dist = math.hypot(self.goal[0] - pose[0], self.goal[1] - pose[1])
+        if self.phase == "tracking":
+            self.n += 1
+            self.sum_ye2 += cmd.ye * cmd.ye
+            self.max_abs_ye = max(self.max_abs_ye, abs(cmd.ye))
+            self.max_abs_xe = max(self.max_abs_xe, abs(cmd.xe))
+            self.saturated_ticks += bool(cmd.saturated)
+            if abs(cmd.ye) > cfg.diverge_mm or abs(cmd.xe) > 2.0 * cfg.diverge_mm:
+                which = "lateral" if abs(cmd.ye) > cfg.diverge_mm else "along-track"
+                err = cmd.ye if which == "lateral" else cmd.xe
+                self._end("failed", "tracking_diverged",
+                          f"{which} error {abs(err):.0f} mm exceeds the bound of "
+                          f"{cfg.diverge_mm * (1 if which == 'lateral' else 2):.0f} mm", now)
+                vl = vr = 0.0
+            elif ref.done:
+                if dist < cfg.tolerance_mm:
+                    if self._within_since is None:
+                        self._within_since = now
+                    if max(abs(vl), abs(vr)) < cfg.stop_speed_mm_s or now - self._within_since >= cfg.settle_s:
+                        self._set_phase("aligning" if self.goal_theta is not None else "stopping", now)
+                        vl = vr = 0.0
+                else:
+                    self._within_since = None
+                    if t > self.reference.duration_s + cfg.goal_timeout_s:
+                        self._end("failed", "goal_not_reached",
+                                  f"{dist:.0f} mm from the goal {cfg.goal_timeout_s:g} s after the reference ended", now)
+                        vl = vr = 0.0
+        elif self.phase == "aligning":
+            err = wrap_angle(float(self.goal_theta) - pose[2])
+            if abs(err) < cfg.heading_tolerance_rad or now - self._phase_since > cfg.align_timeout_s:
+                self._set_phase("stopping", now)
+                vl = vr = 0.0
+            else:
+                w = max(-cfg.align_rate_rad_s, min(cfg.align_rate_rad_s, 3.0 * err))
+                if abs(w) < 0.08:
+                    w = math.copysign(0.08, err)
+                vl, vr = unicycle_to_wheels(0.0, w, self.robot.wheel_distance_mm)
+        if self.phase == "stopping":
+            vl = vr = 0.0
+            still = max(abs(state.vl), abs(state.vr)) < cfg.stopped_speed_mm_s
+            if still or now - self._phase_since >= cfg.stop_wait_s:
+                self._end("succeeded", None, None, now)
+        self.last = _Sample(pose, (ref.x, ref.y, ref.theta), (cmd.xe, cmd.ye, cmd.thetae), (cmd.s1, cmd.s2), (vl, vr))
+        if vl == cmd.vl and vr == cmd.vr:
+            v, w = cmd.v, cmd.w
+        else:
+            v, w = 0.5 * (vl + vr), (vr - vl) / self.robot.wheel_distance_mm
+        telemetry = {
+            "mission_id": self.mission_id, "phase": self.phase, "t": t,
+            "x": pose[0], "y": pose[1], "theta": pose[2], "odom_seq": state.seq,
+            "odom_age_ms": (now - state.monotonic) * 1e3,
+            "xr": ref.x, "yr": ref.y, "thetar": ref.theta, "v_ref": ref.v, "w_ref": ref.w, "s_ref": ref.s,
+            "xe": cmd.xe, "ye": cmd.ye, "thetae": cmd.thetae, "s1": cmd.s1, "s2": cmd.s2,
+            "v": v, "w": w, "vl": vl, "vr": vr, "saturated": bool(cmd.saturated),
+        }
+        return vl, vr, telemetry
+
+    def _set_phase(self, phase: str, now: float) -> None:
+        self.phase = phase
+        self._phase_since = now
+
+    def _end(self, state: str, code: str | None, message: str | None, now: float) -> None:
+        if self.outcome is None:
+            self.outcome = Outcome(state, code, message, now, time.time())
+
+    def end(self, state: str, code: str | None, message: str | None, now: float | None = None) -> Outcome:
+        """End the run from outside (cancel, stop, robot lost); the first outcome wins."""
+        self._end(state, code, message, time.monotonic() if now is None else now)
+        assert self.outcome is not None
+        return self.outcome
+
+    # -- trace and progress -----------------------------------------------------------------------
+    def trace_due(self, now: float) -> tuple | None:
+        """A trace row (the fields of :data:`service.store.TRACE_FIELDS`) when one is due."""
+        t = self.mission_time(now)
+        # 5 ms of slack for the tick jitter; the schedule is fixed (no drift)
+        if t + 0.005 < self._next_trace and self.outcome is None:
+            return None
+        self._next_trace += self.cfg.trace_period_s
+        if self._next_trace <= t:
+            self._next_trace = t + self.cfg.trace_period_s
+        return self.trace_row(t)
+
+    def trace_row(self, t: float) -> tuple:
+        s = self.last
+        return (round(t, 4), *s.pose, *s.ref, *s.errors, *s.wheels, *s.surfaces)
+
+    def state_due(self, now: float) -> bool:
+        if now < self._next_state:
+            return False
+        self._next_state = now + self.cfg.state_period_s
+        return True
+
+    def progress(self, now: float) -> dict:
+        x, y, th = self.last.pose
+        self.progress_s = self.reference.nearest_s(x, y, hint=self.progress_s)
+        total = self.reference.length_mm
+        return {
+            "distance_done_mm": round(self.progress_s, 1),
+            "distance_remaining_mm": round(self.reference.distance_remaining(self.progress_s), 1),
+            "path_length_mm": round(total, 1),
+            "elapsed_s": round(self.mission_time(now), 3),
+            "phase": self.phase,
+            "pose": {"x": round(x, 2), "y": round(y, 2), "theta": round(th, 5)},
+        }
+
+    def summary(self) -> dict:
+        """max / rms lateral error over the tracking phase (mm)."""
+        rms = math.sqrt(self.sum_ye2 / self.n) if self.n else 0.0
+        return {"max_lateral_error_mm": self.max_abs_ye, "rms_lateral_error_mm": rms,
+                "max_along_track_error_mm": self.max_abs_xe,
+                "saturated_fraction": self.saturated_ticks / self.n if self.n else 0.0}
+
+
+# -- the loop --------------------------------------------------------------------------------------------
+@dataclass
+class LoopCallbacks:
+    """What the loop hands over (each must only enqueue or do cheap in-memory work)."""
+
+    telemetry: Callable[[dict], None] = lambda doc: None
+    trace: Callable[[str, tuple], None] = lambda mission_id, row: None
+    progress: Callable[[MissionRun, float], None] = lambda run, now: None
+    ended: Callable[[MissionRun], None] = lambda run: None
+
+
+class ControlLoop:
+    """The control thread. ``start()`` / ``stop()``; ``start_run(run)`` hands it a mission."""
+
+    def __init__(
+        self,
+        hal: RobotInterface,
+        control_hz: float = 50.0,
+        stale_s: float = 0.3,
+        callbacks: LoopCallbacks | None = None,
+    ) -> None:
+        if not (0.0 < control_hz <= 1000.0):
+            raise ValueError(f"control_hz must be in (0, 1000], got {control_hz!r}")
+        self.hal = hal
+        self.hz = float(control_hz)
+        self.period = 1.0 / self.hz
+        self.stale_s = float(stale_s)
+        self.cb = callbacks or LoopCallbacks()
+        self.stats = LoopStats(self.period)
+        self._lock = threading.RLock()
+        self._run: MissionRun | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._seq = 0
+        self.last_command: dict | None = None
+        self.last_error: str | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._main, name="control-loop", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread (wheels zeroed if a run was active; the run is returned by
+        :meth:`abort` to the caller beforehand)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- commands from other threads ------------------------------------------------------------------
+    def start_run(self, run: MissionRun) -> None:
+        with self._lock:
+            if self._run is not None:
+                raise RuntimeError(f"mission {self._run.mission_id} is already running")
+            self._run = run
+
+    @property
+    def run(self) -> MissionRun | None:
+        return self._run
+
+    def abort(self, mission_id: str | None, state: str, code: str | None, message: str | None) -> MissionRun | None:
+        """End the active run (``mission_id`` None: whichever) with the given outcome, zero the
+        wheels at once, and return it (None if no such run). The caller finalises it."""
+        with self._lock:
+            run = self._run
+            if run is None or (mission_id is not None and run.mission_id != mission_id):
+                return None
+            self._run = None
+            run.end(state, code, message)
+            self._zero()
+            self._push_last(run)
+            return run
+
+    def emergency_stop(self) -> MissionRun | None:
+        """Zero the wheels now; the active run (if any) ends failed ``emergency_stop``."""
+        with self._lock:
+            run = self._run
+            self._run = None
+            self._zero()
+            if run is not None:
+                run.end("failed", "emergency_stop", "emergency stop requested (POST /robot/stop)")
+                self._push_last(run)
+            return run
+
+    def pause(self, mission_id: str) -> bool:
+        with self._lock:
+            run = self._run
+            if run is None or run.mission_id != mission_id:
+                return False
+            run.pause(time.monotonic())
+            self._zero()
+            return True
+
+    def resume(self, mission_id: str) -> bool:
+        with self._lock:
+            run = self._run
+            if run is None or run.mission_id != mission_id:
+                return False
+            run.resume(time.monotonic())
+            return True
+
+    # -- the thread -----------------------------------------------------------------------------------
+    def _zero(self) -> None:
+        try:
+            self.hal.write(WheelCommand(0.0, 0.0))
+            self._note_command(0.0, 0.0)
+        except HalError as exc:
+            self.last_error = f"stop failed: {exc}"
+
+    def _note_command(self, vl: float, vr: float) -> None:
+        self.last_command = {"vl": vl, "vr": vr, "stamp": time.time(), "monotonic": time.monotonic()}
+
+    def _push_last(self, run: MissionRun) -> None:
+        """The final trace row of a run that ends."""
+        try:
+            self.cb.trace(run.mission_id, run.trace_row(run.mission_time(time.monotonic())))
+        except Exception:  # noqa: BLE001
+            log.exception("trace callback failed")
+
+    def _main(self) -> None:
+        period = self.period
+        next_deadline = time.monotonic()
+        last_start: float | None = None
+        while not self._stop.is_set():
+            start = time.monotonic()
+            try:
+                self._tick(start, period if last_start is None else start - last_start)
+            except Exception:  # noqa: BLE001 - the loop must survive anything
+                log.exception("control tick failed")
+                with self._lock:
+                    run, self._run = self._run, None
+                    self._zero()
+                if run is not None:
+                    run.end("failed", "internal_error", "the control loop failed (see the service log)")
+                    self.cb.ended(run)
+            end = time.monotonic()
+            if last_start is not None:
+                self.stats.add(start, start - last_start, end - start)
+            last_start = start
+            next_deadline += period
+            if next_deadline <= end:  # missed: skip to the next deadline in the future
+                missed = int((end - next_deadline) // period) + 1
+                self.stats.missed_deadlines += missed
+                next_deadline += missed * period
+            self._stop.wait(next_deadline - time.monotonic())
+        with self._lock:
+            if self._run is not None:
+                self._zero()
+
+    def _tick(self, now: float, period: float) -> None:
+        ended: MissionRun | None = None
+        telemetry: dict | None = None
+        trace_row = None
+        progress_due = False
+        with self._lock:
+            run = self._run
+            if run is None:
+                return
+            state = self.hal.read()
+            if state is None or now - state.monotonic > self.stale_s:
+                age = "no odometry" if state is None else f"odometry {1e3 * (now - state.monotonic):.0f} ms old"
+                run.end("failed", "robot_lost", f"{age} (limit {self.stale_s * 1e3:.0f} ms)", now)
+                self._run = None
+                self._zero()
+                ended = run
+            elif run.paused:
+                self._zero()
+            else:
+                vl, vr, telemetry = run.tick(now, state)
+                if run.outcome is not None:
+                    vl = vr = 0.0
+                try:
+                    self.hal.write(WheelCommand(vl, vr))
+                    self._note_command(vl, vr)
+                except HalError as exc:
+                    run.end("failed", "robot_lost", f"wheel command failed: {exc}", now)
+                    self._zero()
+                if run.outcome is not None:
+                    self._run = None
+                    ended = run
+                trace_row = run.trace_due(now)
+                progress_due = run.state_due(now)
+        # outside the lock: cheap hand-overs only
+        if telemetry is not None:
+            self._seq += 1
+            telemetry["seq"] = self._seq
+            telemetry["stamp"] = time.time()
+            telemetry["period_ms"] = period * 1e3
+            telemetry["overrun"] = period > 1.5 * self.period
+            self.cb.telemetry(telemetry)
+        if trace_row is not None:
+            self.cb.trace(run.mission_id, trace_row)
+        if progress_due and ended is None:
+            self.cb.progress(run, now)
+        if ended is not None:
+            if trace_row is None:
+                self._push_last(ended)
+            self.cb.ended(ended)

@@ -1,0 +1,78 @@
+"""Missions: create, list, read, path, trace, cancel, pause, resume."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fastapi import APIRouter, Depends, Query, Response
+
+from service.deps import get_ctx
+from service.schemas import ErrorBody, MissionRequest
+
+router = APIRouter(tags=["missions"])
+
+State = Literal["queued", "planning", "running", "paused", "succeeded", "failed", "canceled"]
+_404 = {404: {"model": ErrorBody, "description": "unknown mission"}}
+_409 = {409: {"model": ErrorBody, "description": "the mission is not in a state that allows this"}}
+
+
+@router.post(
+    "/missions",
+    status_code=201,
+    summary="Start a mission: plan from the robot's pose to the goal and drive there",
+    responses={
+        409: {"model": ErrorBody, "description": "mission_active (unless preempt)"},
+        422: {"model": ErrorBody, "description": "invalid_map, goal_in_obstacle, start_in_collision, unknown_planner"},
+        503: {"model": ErrorBody, "description": "robot_offline"},
+        404: {"model": ErrorBody, "description": "unknown map_id"},
+    },
+)
+def create_mission(req: MissionRequest, response: Response, ctx=Depends(get_ctx)) -> dict:
+    doc = ctx.missions.create(req)
+    response.headers["Location"] = f"/missions/{doc['id']}"
+    return doc
+
+
+@router.get("/missions", summary="Missions, newest first")
+def list_missions(
+    state: State | None = Query(None), limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
+    ctx=Depends(get_ctx),
+) -> list[dict]:
+    return ctx.missions.list(state, limit, offset)
+
+
+@router.get("/missions/{mission_id}", summary="The Mission document", responses=_404)
+def get_mission(mission_id: str, ctx=Depends(get_ctx)) -> dict:
+    return ctx.missions.get(mission_id)
+
+
+@router.get("/missions/{mission_id}/path", summary="The mission's Path document", responses=_404)
+def get_path(mission_id: str, ctx=Depends(get_ctx)) -> dict:
+    return ctx.missions.path(mission_id)
+
+
+@router.get(
+    "/missions/{mission_id}/trace",
+    summary="The driven trajectory with reference and errors (10 Hz lists)",
+    description="Lists of equal length: t (s), x, y, theta (robot), xr, yr, thetar (reference), "
+    "xe, ye, thetae (errors of equation 4), vl, vr (commanded wheel speeds, mm/s), s1, s2 (surfaces).",
+    responses=_404,
+)
+def get_trace(mission_id: str, ctx=Depends(get_ctx)) -> dict:
+    return ctx.missions.trace(mission_id)
+
+
+@router.post("/missions/{mission_id}/cancel", summary="Cancel (wheels stop at once)", responses={**_404, **_409})
+def cancel(mission_id: str, ctx=Depends(get_ctx)) -> dict:
+    return ctx.missions.cancel(mission_id)
+
+
+@router.post("/missions/{mission_id}/pause", summary="Pause (wheels stop, mission time freezes)",
+             responses={**_404, **_409})
+def pause(mission_id: str, ctx=Depends(get_ctx)) -> dict:
+    return ctx.missions.pause(mission_id)
+
+
+@router.post("/missions/{mission_id}/resume", summary="Resume a paused mission", responses={**_404, **_409})
+def resume(mission_id: str, ctx=Depends(get_ctx)) -> dict:
+    return ctx.missions.resume(mission_id)

@@ -1,0 +1,42 @@
+"""``POST /plan``: a Path document; nothing moves."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+
+from nav.errors import PlanningError, UnknownPlanner
+from nav.planning import check_endpoints, plan
+from nav.robot import KHEPERA_IV
+from service.deps import get_ctx
+from service.errors import ApiError, robot_offline
+from service.schemas import ErrorBody, PlanRequest, check_planner
+
+router = APIRouter(tags=["plan"])
+
+
+@router.post(
+    "/plan",
+    summary="Plan a path (from the robot's pose when start is left out)",
+    responses={422: {"model": ErrorBody, "description": "invalid_map, goal_in_obstacle, start_in_collision, "
+                     "unknown_planner, ..."}, 503: {"model": ErrorBody, "description": "robot_offline"}},
+)
+def plan_path(req: PlanRequest, ctx=Depends(get_ctx)) -> dict:
+    planner = check_planner(req.planner)
+    _, world = ctx.maps.resolve(req.map, req.map_id)
+    if req.start is not None:
+        start = (req.start.x, req.start.y)
+    else:
+        state = ctx.hal.read()
+        if state is None or state.age_s() > ctx.settings.stale_s:
+            raise robot_offline("no current odometry: give 'start' or bring the robot online")
+        start = (state.x, state.y)
+    goal = (req.goal.x, req.goal.y)
+    try:
+        check_endpoints(world, KHEPERA_IV, start, goal)
+    except PlanningError as exc:
+        raise ApiError(422, exc.reason, str(exc)) from None
+    margin = req.margin_mm if req.margin_mm is not None else ctx.settings.default_margin_mm
+    try:
+        return plan(world, start, goal, planner, KHEPERA_IV, margin).to_dict()
+    except UnknownPlanner as exc:  # pragma: no cover - checked above
+        raise ApiError(422, "unknown_planner", str(exc)) from None

@@ -1,0 +1,71 @@
+"""The robot: state, emergency stop, odometry pose; and the control loop's statistics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Query
+
+from hal.base import HalError
+from service.deps import get_ctx
+from service.errors import ApiError
+from service.schemas import ErrorBody, RobotPoseRequest
+
+router = APIRouter(tags=["robot"])
+
+
+def _odometry(ctx) -> dict | None:
+    state = ctx.hal.read()
+    if state is None:
+        return None
+    return {**state.to_odom(), "age_s": round(state.age_s(), 4)}
+
+
+@router.get("/robot", summary="Connection state, last odometry, last wheel command, HAL backend")
+def robot(ctx=Depends(get_ctx)) -> dict:
+    odom = _odometry(ctx)
+    info = ctx.hal.info()
+    fresh = odom is not None and odom["age_s"] <= ctx.settings.stale_s
+    last = ctx.loop.last_command
+    return {
+        "hal": ctx.hal.name,
+        "connected": bool(info.connected and fresh),
+        "backend_connected": bool(info.connected),
+        "odometry": odom,
+        "last_command": None if last is None else {k: last[k] for k in ("vl", "vr", "stamp")},
+        "backend": info.detail,
+        "hal_error": ctx.hal_error,
+        "active_mission": ctx.missions.active_id,
+        "control": ctx.loop.stats.summary(window_s=10.0),
+    }
+
+
+@router.post("/robot/stop", summary="Emergency stop: wheels to zero at once; the active mission fails")
+def stop(ctx=Depends(get_ctx)) -> dict:
+    doc = ctx.missions.emergency_stop()
+    return {"stopped": True, "mission": doc}
+
+
+@router.post(
+    "/robot/pose",
+    summary="Set the odometry pose (sim: teleports the simulated robot; khepera4: resets dead reckoning)",
+    responses={409: {"model": ErrorBody, "description": "a mission is active"}},
+)
+def set_pose(req: RobotPoseRequest, ctx=Depends(get_ctx)) -> dict:
+    if ctx.missions.active_id is not None:
+        raise ApiError(409, "mission_active", f"mission {ctx.missions.active_id} is active")
+    hal = ctx.hal
+    try:
+        if hasattr(hal, "set_pose"):
+            x, y, th = hal.set_pose(req.x, req.y, req.theta)
+        elif hasattr(hal, "reset_pose"):
+            hal.reset_pose(req.x, req.y, req.theta)
+            x, y, th = req.x, req.y, req.theta
+        else:
+            raise ApiError(422, "unsupported", f"the {hal.name} backend cannot set its pose")
+    except HalError as exc:
+        raise ApiError(503, "robot_offline", str(exc)) from None
+    return {"x": x, "y": y, "theta": th}
+
+
+@router.get("/control/stats", summary="Control loop period, work time and overruns")
+def control_stats(window_s: float | None = Query(None, gt=0, le=3600), ctx=Depends(get_ctx)) -> dict:
+    return {**ctx.loop.stats.summary(window_s), "mission_active": ctx.loop.run is not None}

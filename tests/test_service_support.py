@@ -1,0 +1,135 @@
+"""Helpers for the service's end-to-end tests (no tests here): a real ``sim_robot`` and a real
+``python -m service`` on free loopback ports, an independent Zenoh session and REST client.
+
+Every process is started through :func:`tests.procs.managed_process` and stopped when its
+``with`` block (or fixture) ends, whatever happens.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+from nav.world import Map
+from tests.procs import JsonCollector, free_port, managed_process, query_json, start_sim_robot, wait_for, zenoh_session
+
+SERVICE_READY = r"^khepera-service ready: (http://\S+)"
+PAPER = json.loads((Path(__file__).resolve().parents[1] / "service" / "scenarios" / "paper.json").read_text())
+START = tuple(PAPER["start"])  # (200, 0, pi/4)
+TERMINAL = ("succeeded", "failed", "canceled")
+ROBOT_RADIUS = 70.4
+
+
+def scenario(name: str) -> dict:
+    return next(s for s in PAPER["scenarios"] if s["name"] == name)
+
+
+def service_cmd(http_port: int, zenoh_port: int, db: str, connect: list[str], extra=()) -> list[str]:
+    cmd = [sys.executable, "-m", "service", "--port", str(http_port), "--listen", f"tcp/127.0.0.1:{zenoh_port}",
+           "--db", db]
+    for ep in connect:
+        cmd += ["--connect", ep]
+    return [*cmd, *extra]
+
+
+@contextlib.contextmanager
+def start_service(db: str, connect: list[str], extra=(), http_port: int | None = None,
+                  zenoh_port: int | None = None, timeout: float = 20.0):
+    """A running service; yields (proc, base_url, zenoh_port)."""
+    http_port = http_port or free_port()
+    zenoh_port = zenoh_port or free_port()
+    with managed_process(service_cmd(http_port, zenoh_port, db, connect, extra), SERVICE_READY, timeout,
+                         term_timeout=8.0) as proc:
+        yield proc, proc.ready_match.group(1), zenoh_port
+
+
+def wait_connected(client: httpx.Client, timeout: float = 15.0) -> dict:
+    ok = wait_for(lambda: client.get("/health").json().get("robot_connected"), timeout, 0.05)
+    assert ok, client.get("/health").json()
+    return client.get("/robot").json()
+
+
+@dataclass
+class Stack:
+    """sim_robot + service + an independent observer (Zenoh session and collectors)."""
+
+    sim_port: int
+    url: str
+    zenoh_port: int
+    client: httpx.Client
+    session: object
+    sim: object
+    service: object
+    prefix: str = "khepera"
+    collectors: dict = field(default_factory=dict)
+
+    def collector(self, suffix: str) -> JsonCollector:
+        if suffix not in self.collectors:
+            self.collectors[suffix] = JsonCollector(self.session, f"{self.prefix}/{suffix}")
+        return self.collectors[suffix]
+
+    def set_sim_pose(self, pose=START) -> None:
+        """Teleport the simulated robot (sim's {prefix}/sim/pose queryable), wait until the
+        service's odometry shows it."""
+        x, y, th = pose
+        query_json(self.session, f"{self.prefix}/sim/pose", json.dumps({"x": x, "y": y, "theta": th}))
+
+        def there():
+            odom = self.client.get("/robot").json()["odometry"]
+            return odom and math.hypot(odom["x"] - x, odom["y"] - y) < 0.5 and abs(odom["vl"]) < 1e-6 \
+                and abs(odom["vr"]) < 1e-6
+        assert wait_for(there, 5.0, 0.02), self.client.get("/robot").json()
+
+
+@contextlib.contextmanager
+def sim_and_service(tmp_path, sim_args=(), service_args=(), db_name="k.db"):
+    sim_port = free_port()
+    with contextlib.ExitStack() as es:
+        sim = es.enter_context(start_sim_robot(sim_port, ["--pose", ",".join(map(str, START)), *sim_args]))
+        svc, url, zport = es.enter_context(
+            start_service(str(tmp_path / db_name), [f"tcp/127.0.0.1:{sim_port}"], service_args))
+        client = es.enter_context(httpx.Client(base_url=url, timeout=10.0))
+        session = es.enter_context(zenoh_session([sim_port, zport]))
+        wait_connected(client)
+        stack = Stack(sim_port, url, zport, client, session, sim, svc)
+        try:
+            yield stack
+        finally:
+            for c in stack.collectors.values():
+                c.close()
+
+
+def wait_terminal(client: httpx.Client, mid: str, timeout: float = 90.0, states=TERMINAL) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        doc = client.get(f"/missions/{mid}").json()
+        if doc["state"] in states:
+            return doc
+        assert time.monotonic() < deadline, f"mission {mid} still {doc['state']} after {timeout} s: {doc}"
+        time.sleep(0.1)
+
+
+def odom_clearance(world: Map, odoms: list[dict]) -> float:
+    """Smallest clearance (mm) of the robot's disk at every received odometry pose."""
+    best = math.inf
+    for o in odoms:
+        c, _ = world.point_clearance((o["x"], o["y"]), ROBOT_RADIUS)
+        best = min(best, c)
+    return best
+
+
+def first_still_after(collector: JsonCollector, t0: float, limit_mm_s: float = 1.0) -> float | None:
+    """Local receive time of the first odometry after ``t0`` with both wheels below the limit."""
+    with collector._lock:  # noqa: SLF001 - read the timestamps the collector keeps
+        samples = list(collector.samples)
+    for t, _, doc in samples:
+        if t >= t0 and abs(doc["vl"]) < limit_mm_s and abs(doc["vr"]) < limit_mm_s:
+            return t
+    return None

@@ -16,9 +16,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.maps import random_map  # noqa: E402
-from nav.planning import plan  # noqa: E402
-from nav.planners.optimal import OptimalPlanner  # noqa: E402
+from bench.maps import random_map
+from nav.planners.optimal import OptimalPlanner
+from nav.planning import plan
 
 
 def main() -> None:
@@ -32,7 +32,7 @@ def main() -> None:
         for seed in range(args.seeds):
             world, start, goal = random_map(n, seed)
             t0 = time.perf_counter()
-            raw = OptimalPlanner(world).compute(start, goal)
+            OptimalPlanner(world).compute(start, goal)
             first.append((time.perf_counter() - t0) * 1e3)
             t0 = time.perf_counter()
             OptimalPlanner(world).compute(start, goal)

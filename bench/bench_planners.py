@@ -395,8 +395,8 @@ def _labels(recs: list[Rec]) -> list[str]:
     return out
 
 
-def _label_title(label: str, recs: list[Rec]) -> str:
-    maps = {r.map_name for r in recs if r.label == label}
+def _label_title(label: str, recs: list[Rec], peer_only: bool = False) -> str:
+    maps = {r.map_name for r in recs if r.label == label and (not peer_only or r.peer_ok is not None)}
     if label == "paper":
         return f"paper ({len(maps)} maps)"
     return f"{label} obst. ({len(maps)} maps)"
@@ -443,7 +443,8 @@ def report(recs: list[Rec], args, argv: list[str], elapsed_s: float) -> str:
         f"- {len(recs)} requests on {n_maps} maps; margin {MARGIN_MM:g} mm, robot radius {KHEPERA_IV.radius_mm:g} mm; "
         f"random maps: sizes {args.sizes}, {args.seeds} seed(s), {args.pairs} start/goal pair(s) per map; "
         f"cold = median of {args.reps} fresh Map(s), warm = median of {args.warm_reps} repeats; "
-        f"peer polygons: {args.sides} sides per circle; total run {elapsed_s:.0f} s"
+        f"peer: {args.sides} sides per circle, run on every map up to {args.peer_full_upto} obstacles and on "
+        f"seed 0 above; total run {elapsed_s:.0f} s"
     )
     L.append("")
     labels = _labels(recs)
@@ -515,7 +516,7 @@ def report(recs: list[Rec], args, argv: list[str], elapsed_s: float) -> str:
         lr = [r.length["optimal"] / r.peer_length for r in both if r.peer_length > 0]
         ec = [r.plan_cold["optimal"] for r in rs]
         L.append(
-            f"| {_label_title(lab, recs)} | {len(rs)} | {len(pk)}/{len(rs)} | {eok}/{len(rs)} | "
+            f"| {_label_title(lab, recs, True)} | {len(rs)} | {len(pk)}/{len(rs)} | {eok}/{len(rs)} | "
             f"{_f(_med([r.peer_store_ms for r in pk]))} | {_f(_med([r.peer_query_ms for r in pk]))} | "
             f"{_f(_med(tot))} | {_f(max(tot) if tot else None)} | {_f(_med(ec))} | {_f(max(ec))} | "
             f"{_f(_med(sr), 1)} ({_f(min(sr) if sr else None, 1)}) | {_f(_med(src), 1)} | "
@@ -587,7 +588,7 @@ def report(recs: list[Rec], args, argv: list[str], elapsed_s: float) -> str:
         if rs:
             m = _med([(r.peer_store_ms + r.peer_query_ms) / r.plan_cold["optimal"] for r in rs])
             L.append(
-                f"- exact >= 50x faster than peer store+query, {_label_title(lab, recs)}: "
+                f"- exact >= 50x faster than peer store+query, {_label_title(lab, recs, True)}: "
                 f"{'met' if m >= 50 else 'NOT met'} (median {m:.0f}x, "
                 f"{sum(1 for r in rs if r in slow)}/{len(rs)} requests below 50x)"
             )

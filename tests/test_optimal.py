@@ -8,7 +8,7 @@ slightly more inflated obstacles, built with shapely). Units: mm.
 
 from __future__ import annotations
 
-import heapq
+import itertools
 import math
 import random
 
@@ -17,7 +17,9 @@ import pytest
 import shapely
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from shapely.geometry import LineString, Point as SPoint, Polygon as SPolygon, box
+from shapely.geometry import LineString, box
+from shapely.geometry import Point as SPoint
+from shapely.geometry import Polygon as SPolygon
 
 from nav.errors import NoPath
 from nav.planners.optimal import OptimalPlanner
@@ -47,7 +49,7 @@ def assert_continuous(segments, start, goal, tol=1e-6):
     assert segments, "no pieces"
     p0 = segments[0].start if isinstance(segments[0], Line) else segments[0].start_point
     assert math.dist(p0, start) <= tol
-    for a, b in zip(segments, segments[1:]):
+    for a, b in itertools.pairwise(segments):
         ea = a.end if isinstance(a, Line) else a.end_point
         sb = b.start if isinstance(b, Line) else b.start_point
         assert math.dist(ea, sb) <= tol, (a, b)
@@ -258,6 +260,90 @@ def test_paper_scenarios_plan_fast_and_ok():
             t0 = time.perf_counter()
             OptimalPlanner(world).compute(start, tuple(goal))
             assert (time.perf_counter() - t0) < 0.05
+
+
+def test_start_touching_an_obstacle_steps_out_and_plans():
+    world = Map.build([circle(0, 0, 129.6), rect(400, -600, 450, 600, "w")])
+    start = (200.0, 0.0)  # clearance 0: the robot touches the circle
+    assert world.point_clearance(start, R_R)[0] == pytest.approx(0.0, abs=1e-9)
+    res = run(world, start, (900.0, 0.0))
+    assert res.ok and res.min_clearance_mm >= 0.0
+    first = res.segments[0]
+    assert isinstance(first, Line) and first.length < 0.06  # the short step straight out
+
+
+def test_degenerate_polygons_give_the_same_path():
+    start, goal = (-300.0, 300.0), (700.0, 320.0)
+    plain = run(Map.build([rect(0, 0, 400, 600)]), start, goal)
+    # the same rectangle with collinear vertices in the middle of its edges
+    collinear = poly([(0, 0), (200, 0), (400, 0), (400, 300), (400, 600), (0, 600), (0, 300)])
+    res = run(Map.build([collinear]), start, goal)
+    assert plain.ok and res.ok and res.length_mm == pytest.approx(plain.length_mm, rel=1e-12)
+    # two rectangles sharing an edge act as their union
+    start, goal = (400.0, -300.0), (420.0, 900.0)
+    merged = run(Map.build([rect(0, 0, 800, 600)]), start, goal)
+    shared = run(Map.build([rect(0, 0, 400, 600, "a"), rect(400, 0, 800, 600, "b")]), start, goal)
+    assert merged.ok and shared.ok and shared.length_mm == pytest.approx(merged.length_mm, rel=1e-12)
+
+
+def test_nested_and_overlapping_obstacles():
+    big = rect(0, 0, 1000, 1000, "big")
+    inner = poly([(400, 400), (600, 400), (500, 600)], "inner")
+    world = Map.build([big, inner, circle(300, 300, 100, "in"), circle(1000, 500, 150, "half-out")])
+    res = run(world, (-300.0, 500.0), (1400.0, 520.0))
+    assert res.ok and res.min_clearance_mm == pytest.approx(DELTA, abs=0.05)
+
+
+def test_far_from_the_origin_gives_the_same_length():
+    def world(o):
+        return Map.build([circle(o + 1000, o, 200), rect(o + 1500, o - 800, o + 1550, o + 300, "w")])
+
+    near = run(world(0.0), (0.0, 0.0), (2500.0, 0.0))
+    far = run(world(1e6), (1e6, 1e6), (1e6 + 2500.0, 1e6))
+    assert near.ok and far.ok and far.length_mm == pytest.approx(near.length_mm, rel=1e-9)
+
+
+def test_goal_in_a_pocket_of_a_large_map_is_found_unreachable_quickly():
+    import time
+
+    from bench.maps import random_map
+
+    world, start, goal = random_map(160, 0)
+    gx, gy = goal[0] - 600, goal[1] - 600
+    ring = [circle(gx + 400 * math.cos(a), gy + 400 * math.sin(a), 120, f"ring{k}")
+            for k, a in enumerate(np.linspace(0, 2 * math.pi, 14, endpoint=False))]
+    walled = Map.build(list(world.obstacles) + ring, bounds=world.bounds)
+    t0 = time.perf_counter()
+    res = plan(walled, start, (gx, gy), "optimal")
+    assert res.status == "no_path" and res.reason == "unreachable"
+    assert time.perf_counter() - t0 < 5.0
+    res = plan(walled, (gx, gy), start, "optimal")
+    assert res.status == "no_path" and res.reason == "unreachable"
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_plain_python_path_for_small_circle_maps_agrees_with_the_vectorised_one(seed, monkeypatch):
+    import nav.planners.optimal as opt
+
+    rng = random.Random(1000 + seed)
+    obs = [circle(rng.uniform(0, 2000), rng.uniform(0, 2000), rng.uniform(30, 400), f"c{k}")
+           for k in range(rng.randint(1, opt._TINY_MAX))]
+    world = Map.build(obs, bounds=Bounds(-400, -400, 2400, 2400) if seed % 2 else None)
+    start = free_point(rng, world, -300, 2300, 0.0, x_range=(-300, 300))
+    goal = free_point(rng, world, -300, 2300, 0.0, x_range=(1700, 2300))
+    if start is None or goal is None:
+        pytest.skip("no free start/goal")
+    margin = rng.choice([0.0, 10.0, 30.0])
+    assert opt._is_tiny(world)
+    tiny = plan(world, start, goal, "optimal", margin_mm=margin)
+    monkeypatch.setattr(opt, "_TINY_MAX", 0)
+    assert not opt._is_tiny(world)
+    vec = plan(world, start, goal, "optimal", margin_mm=margin)
+    assert tiny.status == vec.status and tiny.reason == vec.reason
+    if tiny.ok:
+        assert tiny.length_mm == pytest.approx(vec.length_mm, rel=1e-9, abs=1e-9)
+        assert tiny.min_clearance_mm >= 0.0
+        assert len(tiny.danger_circles) == len(vec.danger_circles)
 
 
 # -- brute-force reference --------------------------------------------------------------------

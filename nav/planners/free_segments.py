@@ -21,6 +21,7 @@ import math
 from nav.geometry import representative_point, silhouette
 from nav.planners._greedy import GreedyTangentPlanner
 from nav.planners.base import FreeSegment
+from nav.world import CircleObstacle
 
 Point = tuple[float, float]
 
@@ -33,9 +34,13 @@ class FreeSegmentsPlanner(GreedyTangentPlanner):
         self._blocks: dict[int, tuple[int, ...]] | None = self.world.cache.get(("blocks", self.robot.diameter_mm))
 
     def gap(self, i: int, j: int) -> float:
-        """S_P between obstacles i and j (mm)."""
+        """S_P between obstacles i and j (mm): their true distance (negative when overlapping
+        circles)."""
+        a, b = self.world.obstacles[i], self.world.obstacles[j]
+        if isinstance(a, CircleObstacle) and isinstance(b, CircleObstacle):
+            return math.dist(a.center, b.center) - a.radius - b.radius
         return self.world.obstacle_distance(i, self.world.geoms[j]) - (
-            self.world.obstacles[j].radius if self.world.obstacles[j].kind == "circle" else 0.0
+            b.radius if isinstance(b, CircleObstacle) else 0.0
         )
 
     def blocks(self) -> dict[int, tuple[int, ...]]:
@@ -74,19 +79,33 @@ class FreeSegmentsPlanner(GreedyTangentPlanner):
         ref = math.atan2(goal[1] - start[1], goal[0] - start[0])
         order = []
         for i, ob in enumerate(w.obstacles):
-            sil = silhouette(self.hull((i,)), start)
-            if sil is None:
-                continue
+            ends = _endpoints(ob, start) if isinstance(ob, CircleObstacle) else None
+            if ends is None:
+                sil = silhouette(self.hull((i,)), start)
+                if sil is None:
+                    continue
+                ends = (sil[0][1], sil[1][1])
             c = representative_point(ob)
             b = (math.atan2(c[1] - start[1], c[0] - start[0]) - ref + math.pi) % (2 * math.pi) - math.pi
             if abs(b) < math.pi / 2:  # ahead of the robot
-                order.append((b, i, sil))
+                order.append((b, i, ends))
         order.sort()
         out = []
         D_r = self.robot.diameter_mm
-        for (b1, i, sil1), (b2, j, sil2) in zip(order, order[1:]):
-            a = sil1[1][1]  # i's endpoint of larger bearing
-            bpt = sil2[0][1]  # j's endpoint of smaller bearing
+        for (_, i, ends_i), (_, j, ends_j) in zip(order, order[1:]):
             width = max(self.gap(i, j), 0.0)
-            out.append(FreeSegment(a, bpt, round(width, 3), width >= D_r, (w.obstacles[i].id, w.obstacles[j].id)))
+            # i's endpoint of larger bearing faces j's endpoint of smaller bearing
+            out.append(FreeSegment(ends_i[1], ends_j[0], round(width, 3), width >= D_r,
+                                   (w.obstacles[i].id, w.obstacles[j].id)))
         return tuple(out)
+
+
+def _endpoints(ob: CircleObstacle, p: Point) -> tuple[Point, Point] | None:
+    """The two tangent points of a circle seen from ``p`` (smaller bearing first)."""
+    dx, dy = ob.center[0] - p[0], ob.center[1] - p[1]
+    d = math.hypot(dx, dy)
+    if d <= ob.radius:
+        return None
+    beta, alpha = math.atan2(dy, dx), math.asin(ob.radius / d)
+    tl = math.sqrt(d * d - ob.radius * ob.radius)
+    return tuple((p[0] + tl * math.cos(a), p[1] + tl * math.sin(a)) for a in (beta - alpha, beta + alpha))

@@ -170,7 +170,7 @@ class _FreeArcs:
     grown obstacle or outside the bounds). A run is a maximal free stretch, counter-clockwise
     from ``run_start`` over ``run_len`` radians (runs across angle 0 are merged)."""
 
-    __slots__ = ("off", "ang", "run", "run_start", "run_len", "full")
+    __slots__ = ("ang", "full", "off", "run", "run_len", "run_start")
 
     def locate(self, c: int, theta: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
         """Run id (-1: none) and position in the run (rad) of angles ``theta`` on circle ``c``."""
@@ -192,7 +192,7 @@ class _FreeArcs:
 class _Table:
     """Tangents leaving one (circle, orientation) (or the start point) towards every circle."""
 
-    __slots__ = ("uid", "j", "s2", "phi", "psi", "L", "p1x", "p1y", "p2x", "p2y", "iv", "pos", "status")
+    __slots__ = ("L", "iv", "j", "p1x", "p1y", "p2x", "p2y", "phi", "pos", "psi", "s2", "status", "uid")
 
     def __init__(self, uid, j, s2, phi, psi, L, p1x, p1y, p2x, p2y, iv, pos):
         self.uid = uid
@@ -234,7 +234,6 @@ class _Base:
             if float(np.sum(p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1])) < 0.0:
                 p = p[::-1].copy()
             polys.append(p)
-        self.polys = polys
         sizes = np.array([len(p) for p in polys], dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if len(polys) else np.zeros(0, dtype=np.int64)
         self.poly_edges = [(int(a), int(a + n)) for a, n in zip(starts, sizes)]
@@ -277,10 +276,11 @@ class _Base:
             bb = world.bounds
             scale = max(scale, abs(bb.xmin), abs(bb.xmax), abs(bb.ymin), abs(bb.ymax))
         self.scale = scale
-        self.poly_tree = (
-            STRtree(shapely.box(*np.array([np.r_[p.min(axis=0), p.max(axis=0)] for p in polys]).T))
-            if polys else None
-        )
+        self.poly_tree = None
+        if polys:
+            lo = np.minimum.reduceat(a, starts, axis=0)
+            hi = np.maximum.reduceat(a, starts, axis=0)
+            self.poly_tree = STRtree(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]))
 
     def inside_polygon(self, px: float, py: float, q: int) -> bool:
         s, t = self.poly_edges[q]
@@ -673,16 +673,18 @@ class _Prep:
 
 # one preprocessing per Map object (maps are immutable): the base geometry and, per grown
 # radius, the search structures; least recently used maps leave first
-_CACHE: OrderedDict[int, tuple[weakref.ref, _Base, dict[float, _Prep]]] = OrderedDict()
+_CACHE: OrderedDict[int, list] = OrderedDict()  # id(map) -> [weakref, _Base | None, {key: prep}]
 _CACHE_MAPS = 32
 _UIDS = itertools.count(1)  # table ids (thread-safe enough: next() is atomic under the GIL)
 
 
-def _get_base(world: Map) -> tuple[_Base, dict[float, _Prep]]:
+def _get_base(world: Map, light: bool = False) -> tuple[_Base | None, dict]:
+    """The map's cache entry: its :class:`_Base` (built unless ``light``) and its per-margin
+    structures."""
     wid = id(world)
     entry = _CACHE.get(wid)
     if entry is None or entry[0]() is not world:
-        entry = (weakref.ref(world, lambda _r, wid=wid: _CACHE.pop(wid, None)), _Base(world), {})
+        entry = [weakref.ref(world, lambda _r, wid=wid: _CACHE.pop(wid, None)), None, {}]
         _CACHE[wid] = entry
         while len(_CACHE) > _CACHE_MAPS:
             _CACHE.popitem(last=False)
@@ -691,6 +693,8 @@ def _get_base(world: Map) -> tuple[_Base, dict[float, _Prep]]:
             _CACHE.move_to_end(wid)
         except KeyError:
             pass
+    if entry[1] is None and not light:
+        entry[1] = _Base(world)
     return entry[1], entry[2]
 
 
@@ -711,9 +715,11 @@ def _get_prep(world: Map, R: float) -> _Prep:
 class OptimalPlanner(Planner):
     """Exact shortest path for the disk robot with safety margin (see the module docstring).
 
-    The margin used is ``min(delta, clearance(start), clearance(goal))`` when start or goal
-    lies within delta of an obstacle or the bounds (but not in collision), and at least the
-    ~0.044 mm that keeps the 5 mm polyline's chords off the obstacles; otherwise delta.
+    Margin used (``RawPlan.notes["margin_mm"]``): delta, or ``min(delta, clearance(start),
+    clearance(goal))`` when start or goal lies within delta of an obstacle or the bounds (but
+    not in collision); never below ``m_min`` (~0.045 mm, what keeps the 5 mm polyline's chords
+    off the obstacles): a start or goal closer than that first steps straight out to it.
+    Maps of at most ``_TINY_MAX`` circles (no polygons) run the same search in plain Python.
     """
 
     name = "optimal"
@@ -723,11 +729,15 @@ class OptimalPlanner(Planner):
         R_r = self.robot.radius_mm
         m_min = math.sqrt(R_r * R_r + (_CHORD_MM / 2) ** 2) - R_r + 1e-4
         m = max(self.margin_mm, m_min)
-        base, _ = _get_base(self.world)
-        cs, us = base.clearance(start, R_r)
+        if _is_tiny(self.world):
+            def clearance(p, rr, w=self.world):
+                return _tiny_clearance(w, p, rr)
+        else:
+            clearance = _get_base(self.world)[0].clearance
+        cs, us = clearance(start, R_r)
         if cs < -1e-9:
             raise StartInCollision(f"start ({start[0]:g}, {start[1]:g}) overlaps an obstacle by {-cs:.3g} mm")
-        cg, ug = base.clearance(goal, R_r)
+        cg, ug = clearance(goal, R_r)
         if cg < -1e-9:
             raise GoalInObstacle(f"goal ({goal[0]:g}, {goal[1]:g}) overlaps an obstacle by {-cg:.3g} mm")
         lim = min(cs, cg)
@@ -743,7 +753,7 @@ class OptimalPlanner(Planner):
             if c < m:
                 step = m - c + 1e-6
                 q = (p[0] + step * u[0], p[1] + step * u[1])
-                if base.clearance(q, R_r)[0] < m:  # pinched: plan with what there is
+                if clearance(q, R_r)[0] < m:  # pinched: plan with what there is
                     return max(lim - 1e-7 * (1.0 + lim), 0.0), start, goal
                 p = q
             ends.append(p)
@@ -768,16 +778,24 @@ class OptimalPlanner(Planner):
                        danger_circles=raw.danger_circles, free_segments=(), notes=notes)
 
     def _plan(self, start: Point, goal: Point, R: float, notes: dict) -> RawPlan:
-        prep = _get_prep(self.world, R)
         if start == goal:
             return RawPlan(segments=(), notes=notes)
+        if _is_tiny(self.world):
+            tp = _get_tiny(self.world, R)
+            if tp.segment_free(start[0], start[1], goal[0], goal[1]):
+                return RawPlan(segments=(Line(start, goal),), notes=notes)
+            if not tp.circles:
+                raise NoPath("no way around the obstacles", reason="unreachable")
+            cx, cy, rho = zip(*tp.circles)
+            return _build((cx, cy, rho), start, goal, _tiny_search(tp, start, goal), notes)
+        prep = _get_prep(self.world, R)
         sx, sy = start
         gx, gy = goal
         if prep.segments_free(np.array([sx]), np.array([sy]), np.array([gx]), np.array([gy]))[0]:
             return RawPlan(segments=(Line(start, goal),), notes=notes)
         if prep.n == 0:
             raise NoPath("no way around the obstacles", reason="unreachable")
-        return _build(prep, start, goal, _race(prep, start, goal), notes)
+        return _build((prep.cx, prep.cy, prep.rho), start, goal, _race(prep, start, goal), notes)
 
 
 class _Search:
@@ -884,7 +902,7 @@ class _Search:
                 if ang < -eps:
                     return
                 ang = max(ang, 0.0)
-            self.goal_entries.append((key, i, s, s * ang, gi))
+            self.goal_entries.append((key, s * ang, gi))
             self.counter += 1
             heapq.heappush(self.heap, (g + r * ang + float(self.gL[gi]), self.counter, -len(self.goal_entries)))
 
@@ -900,7 +918,7 @@ class _Search:
                 return None
             _, _, bid = heappop(heap)
             if bid < 0:
-                key, i, s, sweep, gi = self.goal_entries[-bid - 1]
+                key, sweep, gi = self.goal_entries[-bid - 1]
                 if self.g_status[gi] == 0:
                     free = prep.segments_free(self.gp1x[gi:gi + 1], self.gp1y[gi:gi + 1],
                                               np.array([self.gx]), np.array([self.gy]))[0]
@@ -974,14 +992,16 @@ def _race(prep: _Prep, start: Point, goal: Point) -> list[tuple[int, float, floa
                 raise NoPath("the goal cannot be reached in the free space", reason="unreachable")
 
 
-def _build(prep: _Prep, start: Point, goal: Point, arcs, notes: dict) -> RawPlan:
-    """Turn a chain of arcs into Line/Arc pieces joined end to end."""
+def _build(circles, start: Point, goal: Point, arcs, notes: dict) -> RawPlan:
+    """Turn a chain of arcs on ``circles = (cx, cy, rho)`` into Line/Arc pieces joined end to
+    end."""
     segs: list = []
     cur = start
     turning, danger = [], []
+    ccx, ccy, crho = circles
     for ci, a0, sw in arcs:
-        c = (float(prep.cx[ci]), float(prep.cy[ci]))
-        r = float(prep.rho[ci])
+        c = (float(ccx[ci]), float(ccy[ci]))
+        r = float(crho[ci])
         arc = Arc(c, r, a0, sw)
         p = arc.start_point
         if math.hypot(p[0] - cur[0], p[1] - cur[1]) > 1e-9:
@@ -999,3 +1019,288 @@ def _build(prep: _Prep, start: Point, goal: Point, arcs, notes: dict) -> RawPlan
     return RawPlan(
         segments=tuple(segs), turning_points=tuple(turning), danger_circles=tuple(danger), free_segments=(), notes=notes
     )
+
+
+# --------------------------------------------------------------------------------------
+# small maps of circles only: the same algorithm in plain Python (numpy's per-call cost
+# dominates there); cross-checked against the vectorised one by the tests
+# --------------------------------------------------------------------------------------
+_TINY_MAX = 32
+
+
+def _tiny_tangent(x1, y1, r1s, x2, y2, r2s, slack):
+    """Scalar :func:`_tangents`: (L, p1x, p1y, p2x, p2y, ux, uy) or None."""
+    dx, dy = x2 - x1, y2 - y1
+    d2 = dx * dx + dy * dy
+    k = r2s - r1s
+    l2 = d2 - k * k
+    if d2 <= 0.0 or l2 <= -slack:
+        return None
+    L = math.sqrt(l2) if l2 > 0.0 else 0.0
+    ux = (L * dx + k * dy) / d2
+    uy = (L * dy - k * dx) / d2
+    return L, x1 + r1s * uy, y1 - r1s * ux, x2 + r2s * uy, y2 - r2s * ux, ux, uy
+
+
+class _Tiny:
+    """A map of at most ``_TINY_MAX`` circles (and bounds) grown by ``R``: free runs of every
+    circle and the cache of tangent verdicts."""
+
+    def __init__(self, world: Map, R: float):
+        circles = []
+        for ob in world.obstacles:
+            c = (float(ob.center[0]), float(ob.center[1]), float(ob.radius) + R)
+            if c not in circles:
+                circles.append(c)
+        self.circles = circles
+        self.R = R
+        scale = 1.0 + R
+        for x, y, r in circles:
+            scale = max(scale, abs(x) + r, abs(y) + r)
+        self.bounds = None
+        if world.bounds is not None:
+            b = world.bounds
+            scale = max(scale, abs(b.xmin), abs(b.xmax), abs(b.ymin), abs(b.ymax))
+            self.bounds = (b.xmin + R, b.ymin + R, b.xmax - R, b.ymax - R)
+        self.scale = scale
+        self.tol = 1e-9 * scale + 1e-9
+        self.eps = [10.0 * self.tol / r + 1e-12 for _, _, r in circles]
+        self.runs = [self._free_runs(i) for i in range(len(circles))]
+        self.verdict: dict = {}
+
+    def in_bounds(self, x: float, y: float) -> bool:
+        if self.bounds is None:
+            return True
+        t = self.tol
+        x0, y0, x1, y1 = self.bounds
+        return x0 - t <= x <= x1 + t and y0 - t <= y <= y1 + t
+
+    def point_bad(self, x: float, y: float) -> bool:
+        if not self.in_bounds(x, y):
+            return True
+        tol = self.tol
+        for cx, cy, r in self.circles:
+            dx, dy = x - cx, y - cy
+            if dx * dx + dy * dy < (r - tol) ** 2:
+                return True
+        return False
+
+    def _free_runs(self, i: int):
+        """[(start, length)] free runs of circle ``i`` (CCW, rad); None when all of it is free."""
+        cx, cy, rho = self.circles[i]
+        br = [0.0]
+        for k, (ox, oy, orr) in enumerate(self.circles):
+            if k == i:
+                continue
+            dx, dy = ox - cx, oy - cy
+            d = math.hypot(dx, dy)
+            if d <= 1e-12:
+                continue
+            cosv = (d * d + rho * rho - orr * orr) / (2.0 * d * rho)
+            if -1.0 < cosv < 1.0:
+                a, h = math.atan2(dy, dx), math.acos(cosv)
+                br += [a + h, a - h]
+        if self.bounds is not None:
+            x0, y0, x1, y1 = self.bounds
+            for X in (x0, x1):
+                v = (X - cx) / rho
+                if -1.0 < v < 1.0:
+                    a = math.acos(v)
+                    br += [a, -a]
+            for Y in (y0, y1):
+                v = (Y - cy) / rho
+                if -1.0 < v < 1.0:
+                    a = math.asin(v)
+                    br += [a, math.pi - a]
+        br = sorted({b % TWO_PI for b in br})
+        n = len(br)
+        bad = []
+        for k in range(n):
+            nxt = br[k + 1] if k + 1 < n else TWO_PI + br[0]
+            m = 0.5 * (br[k] + nxt)
+            bad.append(self.point_bad(cx + rho * math.cos(m), cy + rho * math.sin(m)))
+        if not any(bad):
+            return None
+        runs = []
+        k0 = bad.index(True)
+        cur = None
+        for step in range(1, n + 1):
+            k = (k0 + step) % n
+            ln = ((br[(k + 1) % n] - br[k]) % TWO_PI) if n > 1 else TWO_PI
+            if not bad[k]:
+                if cur is None:
+                    cur = [br[k], ln]
+                else:
+                    cur[1] += ln
+            elif cur is not None:
+                runs.append(tuple(cur))
+                cur = None
+        if cur is not None:
+            runs.append(tuple(cur))
+        return runs
+
+    def locate(self, i: int, theta: float):
+        """(run index, position in it) of angle ``theta`` on circle ``i``; (None, 0) if blocked;
+        run index -1 when the whole circle is free."""
+        runs = self.runs[i]
+        if runs is None:
+            return -1, theta % TWO_PI
+        eps = self.eps[i]
+        for k, (a, ln) in enumerate(runs):
+            t = (theta - a) % TWO_PI
+            if t >= TWO_PI - eps:
+                t -= TWO_PI
+            if t <= ln + eps:
+                return k, t
+        return None, 0.0
+
+    def segment_free(self, x0, y0, x1, y1) -> bool:
+        ex, ey = x1 - x0, y1 - y0
+        ee = ex * ex + ey * ey
+        tol = self.tol
+        for cx, cy, r in self.circles:
+            if ee > 0.0:
+                t = ((cx - x0) * ex + (cy - y0) * ey) / ee
+                t = 0.0 if t < 0.0 else (min(t, 1.0))
+            else:
+                t = 0.0
+            qx, qy = x0 + t * ex - cx, y0 + t * ey - cy
+            if qx * qx + qy * qy < (r - tol) ** 2:
+                return False
+        return True
+
+
+def _tiny_search(tp: _Tiny, start: Point, goal: Point) -> list[tuple[int, float, float]]:
+    """Lazy A* over the tangent graph of a :class:`_Tiny` map; the chain of arcs."""
+    circles, slack = tp.circles, 1e-9 * tp.scale
+    sx, sy = start
+    gx, gy = goal
+    heap: list = []
+    cnt = itertools.count()
+    closed: dict = {}
+    arrivals: dict = {}
+    gverdict: dict = {}
+    hypot = math.hypot
+
+    def push_edges(key, i, s, theta, g, x, y):
+        """Successors of the node on circle ``i`` (orientation ``s``, arrival angle ``theta``),
+        or of the start point (``i < 0``)."""
+        if i >= 0:
+            cx, cy, rho = circles[i]
+            run, t0 = tp.locate(i, theta)
+            if run is None:
+                return
+            eps = tp.eps[i]
+            seen = arrivals.setdefault((i, s), [])
+            for run1, t1, g1 in seen:
+                if run1 == run:
+                    da = (s * (t0 - t1)) % TWO_PI if run < 0 else s * (t0 - t1)
+                    if da >= -eps and g1 + rho * max(da, 0.0) <= g + 1e-9:
+                        return
+            seen.append((run, t0, g))
+            r1s = s * rho
+        else:
+            cx, cy, r1s = x, y, 0.0
+
+        def arc(phi):
+            if i < 0:
+                return 0.0
+            if run < 0:
+                a = (s * (phi - theta)) % TWO_PI
+                return 0.0 if a > TWO_PI - eps else a
+            r2, t2 = tp.locate(i, phi)
+            if r2 != run:
+                return None
+            a = s * (t2 - t0)
+            return None if a < -eps else max(a, 0.0)
+
+        for j, (ox, oy, orr) in enumerate(circles):
+            if j == i:
+                continue
+            for s2 in (1, -1):
+                tg = _tiny_tangent(cx, cy, r1s, ox, oy, s2 * orr, slack)
+                if tg is None:
+                    continue
+                L, p1x, p1y, p2x, p2y, ux, uy = tg
+                if not (tp.in_bounds(p1x, p1y) and tp.in_bounds(p2x, p2y)):
+                    continue
+                a = arc(math.atan2(-s * ux, s * uy)) if i >= 0 else 0.0
+                if a is None:
+                    continue
+                g2 = g + (rho * a if i >= 0 else 0.0) + L
+                psi = math.atan2(-s2 * ux, s2 * uy)
+                heapq.heappush(heap, (g2 + hypot(p2x - gx, p2y - gy), next(cnt), 0,
+                                      (key, s * a, (i, s, j, s2), j, s2, psi, p1x, p1y, p2x, p2y, g2)))
+        if i >= 0:
+            tg = _tiny_tangent(cx, cy, r1s, gx, gy, 0.0, slack)
+            if tg is not None and tp.in_bounds(tg[1], tg[2]):
+                a = arc(math.atan2(-s * tg[5], s * tg[6]))
+                if a is not None:
+                    heapq.heappush(heap, (g + rho * a + tg[0], next(cnt), 1, (key, s * a, i, s, tg[1], tg[2])))
+
+    push_edges(None, -1, 0, 0.0, 0.0, sx, sy)
+    while heap:
+        _, _, kind, item = heapq.heappop(heap)
+        if kind == 1:
+            key, sweep, i, s, p1x, p1y = item
+            v = gverdict.get((i, s))
+            if v is None:
+                v = gverdict[(i, s)] = tp.segment_free(p1x, p1y, gx, gy)
+            if not v:
+                continue
+            arcs = []
+            while key is not None:
+                src_key, src_sweep, j, psi = closed[key]
+                arcs.append((j, psi, sweep))
+                key, sweep = src_key, src_sweep
+            arcs.reverse()
+            return arcs
+        src_key, sweep, key, j, s2, psi, p1x, p1y, p2x, p2y, g2 = item
+        if key in closed:
+            continue
+        if key[0] < 0:
+            ok = tp.segment_free(p1x, p1y, p2x, p2y)
+        else:
+            ok = tp.verdict.get(key)
+            if ok is None:
+                ok = tp.verdict[key] = tp.segment_free(p1x, p1y, p2x, p2y)
+        if not ok:
+            continue
+        closed[key] = (src_key, sweep, j, psi)
+        push_edges(key, j, s2, psi, g2, 0.0, 0.0)
+    raise NoPath("the goal cannot be reached in the free space", reason="unreachable")
+
+
+def _tiny_clearance(world: Map, p: Point, robot_radius: float) -> tuple[float, tuple[float, float]]:
+    """:meth:`_Base.clearance` for a map of circles only, in plain Python."""
+    px, py = p
+    best, away = math.inf, (1.0, 0.0)
+    for ob in world.obstacles:
+        dx, dy = px - ob.center[0], py - ob.center[1]
+        d = math.hypot(dx, dy)
+        if d - ob.radius < best:
+            best = d - ob.radius
+            away = (dx / d, dy / d) if d > 0 else (1.0, 0.0)
+    best -= robot_radius
+    if world.bounds is not None:
+        b = world.bounds
+        for c, u in ((px - b.xmin, (1.0, 0.0)), (b.xmax - px, (-1.0, 0.0)),
+                     (py - b.ymin, (0.0, 1.0)), (b.ymax - py, (0.0, -1.0))):
+            if c - robot_radius < best:
+                best, away = c - robot_radius, u
+    return best, away
+
+
+def _is_tiny(world: Map) -> bool:
+    return len(world.obstacles) <= _TINY_MAX and all(isinstance(ob, CircleObstacle) for ob in world.obstacles)
+
+
+def _get_tiny(world: Map, R: float) -> _Tiny:
+    _, preps = _get_base(world, light=True)
+    key = ("tiny", R)
+    tp = preps.get(key)
+    if tp is None:
+        if len(preps) >= 8:
+            preps.pop(next(iter(preps)))
+        tp = preps[key] = _Tiny(world, R)
+    return tp

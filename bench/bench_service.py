@@ -21,7 +21,6 @@ import os
 import statistics
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -48,41 +47,77 @@ def pct(values: list[float], q: float) -> float:
     return s[lo] + (s[hi] - s[lo]) * (k - lo)
 
 
-class Load:
-    """``n`` concurrent clients polling one URL as fast as they can, in a background thread."""
-
-    def __init__(self, base: str, path: str, n: int) -> None:
-        self.base, self.path, self.n = base, path, n
-        self.latencies: list[float] = []
-        self.errors = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
-
-    async def _worker(self, client: httpx.AsyncClient) -> None:
-        while not self._stop.is_set():
+async def _raw_worker(host: str, port: int, path: str, stop_at: float, lat: list, errs: list) -> None:
+    """One keep-alive HTTP/1.1 connection polling ``path`` (a minimal client: the load generator
+    must cost far less than the server it loads)."""
+    req = f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nAccept: application/json\r\n\r\n".encode()
+    reader, writer = await asyncio.open_connection(host, port)
+    try:
+        while time.monotonic() < stop_at:
             t0 = time.perf_counter()
-            try:
-                r = await client.get(self.path)
-                if r.status_code != 200:
-                    self.errors += 1
-            except httpx.HTTPError:
-                self.errors += 1
-            self.latencies.append(time.perf_counter() - t0)
+            writer.write(req)
+            head = await reader.readuntil(b"\r\n\r\n")
+            status = int(head.split(b" ", 2)[1])
+            length = 0
+            for line in head.split(b"\r\n"):
+                if line[:15].lower() == b"content-length:":
+                    length = int(line[15:])
+            await reader.readexactly(length)
+            lat.append(time.perf_counter() - t0)
+            if status != 200:
+                errs.append(status)
+    except (OSError, asyncio.IncompleteReadError) as exc:
+        errs.append(repr(exc))
+    finally:
+        writer.close()
 
-    async def _main(self) -> None:
-        limits = httpx.Limits(max_connections=self.n, max_keepalive_connections=self.n)
-        async with httpx.AsyncClient(base_url=self.base, limits=limits, timeout=10.0) as client:
-            await asyncio.gather(*(self._worker(client) for _ in range(self.n)))
+
+def load_worker(url: str, path: str, n: int, seconds: float, nice: int = 19) -> None:
+    """``--load-worker``: run ``n`` connections for ``seconds``, print the latencies as JSON."""
+    # The clients of a robot run on other machines; on this one they must not take the CPU from
+    # the service they measure (with 2 cores, a saturating generator at equal priority preempts
+    # the service's GIL holder and every thread of the service waits for it).
+    if nice:
+        os.nice(nice)
+    host, port = url.split("//", 1)[1].rsplit(":", 1)
+    lat: list[float] = []
+    errs: list = []
+
+    async def main() -> None:
+        stop_at = time.monotonic() + seconds
+        await asyncio.gather(*(_raw_worker(host, int(port), path, stop_at, lat, errs) for _ in range(n)))
+
+    t0 = time.monotonic()
+    asyncio.run(main())
+    print(json.dumps({"latencies": lat, "errors": len(errs), "duration": time.monotonic() - t0}))
+
+
+class Load:
+    """``n`` concurrent keep-alive clients polling one URL path, in a separate process (so the
+    load generator's own CPU use does not hide in this one)."""
+
+    nice = 19
+
+    def __init__(self, base: str, path: str, n: int, seconds: float) -> None:
+        import subprocess
+
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__, "--load-worker", base, path, str(n), str(seconds), str(Load.nice)],
+            stdout=subprocess.PIPE, text=True,
+        )
 
     def __enter__(self) -> "Load":
-        self.t0 = time.monotonic()
-        self._thread.start()
         return self
 
     def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(15.0)
-        self.duration = time.monotonic() - self.t0
+        try:
+            out, _ = self.proc.communicate(timeout=60)
+            doc = json.loads(out)
+        except Exception:  # noqa: BLE001 - report what there is
+            self.proc.kill()
+            self.proc.wait()
+            doc = {"latencies": [], "errors": -1, "duration": float("nan")}
+        self.latencies, self.errors, self.duration = doc["latencies"], doc["errors"], doc["duration"]
 
 
 def loop_stats(client: httpx.Client, window_s: float) -> dict:
@@ -106,7 +141,7 @@ def bench_rate(hz: float, phase_s: float, n_clients: int) -> dict:
         with stack, httpx.Client(base_url=stack.url, timeout=10.0) as c:
             # POST /missions latency (created, then canceled at once), robot at the start
             lat = []
-            for i in range(20):
+            for _ in range(20):
                 t0 = time.perf_counter()
                 r = c.post("/missions", json={"map": TABLE4, "goal": {"x": 2500, "y": 7500}, "speed_mm_s": SPEED})
                 lat.append(time.perf_counter() - t0)
@@ -123,7 +158,7 @@ def bench_rate(hz: float, phase_s: float, n_clients: int) -> dict:
             poll_target = f"/missions/{mid}"
             # idle, then idle under load
             out["phases"].append(phase(c, "idle", phase_s))
-            with Load(stack.url, poll_target, n_clients) as load:
+            with Load(stack.url, poll_target, n_clients, phase_s) as load:
                 out["phases"].append(phase(c, f"idle + {n_clients} HTTP clients", phase_s, load))
             out["load_idle"] = (load.latencies, load.errors, load.duration)
             # the mission: Table 4 to (7500, 7500)
@@ -134,7 +169,7 @@ def bench_rate(hz: float, phase_s: float, n_clients: int) -> dict:
                 time.sleep(0.01)
             time.sleep(1.0)
             out["phases"].append(phase(c, "mission", phase_s))
-            with Load(stack.url, f"/missions/{mid}", n_clients) as load:
+            with Load(stack.url, f"/missions/{mid}", n_clients, phase_s) as load:
                 out["phases"].append(phase(c, f"mission + {n_clients} HTTP clients", phase_s, load))
             out["load_mission"] = (load.latencies, load.errors, load.duration)
             while True:
@@ -152,11 +187,19 @@ def fmt(x: float, nd: int = 2) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--load-worker"]:
+        load_worker(argv[1], argv[2], int(argv[3]), float(argv[4]), int(argv[5]))
+        return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--phase-s", type=float, default=10.0, help="length of each measured phase (default 10 s)")
     ap.add_argument("--rates", default="50,200", help="control rates to measure (default 50,200)")
     ap.add_argument("--clients", type=int, default=50, help="concurrent HTTP clients (default 50)")
+    ap.add_argument("--load-nice", type=int, default=19,
+                    help="nice value of the load generator process (default 19: the clients stand for other "
+                         "machines and must not take this machine's CPU from the service; 0: equal priority)")
     args = ap.parse_args(argv)
+    Load.nice = args.load_nice
     rates = [float(r) for r in args.rates.split(",")]
     results = [bench_rate(hz, args.phase_s, args.clients) for hz in rates]
 
@@ -169,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{fmt(p['max'], 3)} | {p['overruns']} | {fmt(p['work_p99'], 3)} | {fmt(p['work_max'], 3)} |")
     print("\n(overrun: a tick period above 1.5 x nominal; work: time spent inside a tick)\n")
 
-    print(f"## HTTP under load ({args.clients} concurrent clients polling `GET /missions/{{id}}`)\n")
+    print(f"## HTTP under load ({args.clients} concurrent keep-alive clients polling `GET /missions/{{id}}`, "
+          f"load generator at nice {args.load_nice})\n")
     print("| rate | phase | requests/s | p50 (ms) | p99 (ms) | max (ms) | errors |")
     print("|---|---|---|---|---|---|---|")
     for res in results:

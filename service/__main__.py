@@ -10,6 +10,7 @@ Exit codes: 0 after a clean stop, 2 for bad flags, 1 when a port is in use or st
 
 from __future__ import annotations
 
+import gc
 import socket
 import sys
 import threading
@@ -91,6 +92,12 @@ def main(argv: list[str] | None = None) -> int:
             if server.should_exit:
                 return
             threading.Event().wait(0.01)
+        # Everything allocated so far (modules, FastAPI routes, pydantic schemas: a few hundred
+        # thousand objects) lives until exit; frozen, the cyclic GC no longer scans it, so that a
+        # full collection under request churn takes ~1 ms instead of ~50 ms of held GIL (which
+        # the control thread would wait for).
+        gc.collect()
+        gc.freeze()
         host = f"[{settings.host}]" if ":" in settings.host else settings.host
         parts = [f"http://{host}:{port}", f"hal {settings.hal}"]
         if settings.listen_endpoints:

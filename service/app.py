@@ -59,6 +59,36 @@ class ServiceContext:
     connector: Any = None
 
 
+class _GuardMiddleware:
+    """Pure ASGI (cheaper than BaseHTTPMiddleware): refuses bodies over ``max_request_bytes``
+    (413) and, when an API token is set, mutating requests without it (401)."""
+
+    def __init__(self, app, settings: Settings) -> None:
+        self.app = app
+        self.settings = settings
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", ())}
+        length = headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > self.settings.max_request_bytes:
+            return await JSONResponse(status_code=413, content={"detail": {
+                "code": "request_too_large",
+                "message": f"request body of {length} bytes exceeds {self.settings.max_request_bytes}"}})(
+                scope, receive, send)
+        token = self.settings.api_token
+        if token and scope.get("method") not in ("GET", "HEAD", "OPTIONS"):
+            from service.deps import token_ok
+
+            if not token_ok(headers, token):
+                return await JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"}, content={
+                    "detail": {"code": "unauthorized",
+                               "message": "missing or wrong API token (Authorization: Bearer ...)"}})(
+                    scope, receive, send)
+        return await self.app(scope, receive, send)
+
+
 def _json_safe(value: Any) -> Any:
     """Non-finite floats as strings (JSON has no NaN), recursively."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -171,25 +201,7 @@ def create_app(settings: Settings | None = None, *, backend: RobotInterface | No
         return JSONResponse(status_code=500, content={"detail": {
             "code": "internal_error", "message": f"{type(exc).__name__} (see the service log)"}})
 
-    @app.middleware("http")
-    async def _limits(request: Request, call_next):
-        length = request.headers.get("content-length")
-        if length is not None:
-            try:
-                too_big = int(length) > settings.max_request_bytes
-            except ValueError:
-                too_big = False
-            if too_big:
-                return JSONResponse(status_code=413, content={"detail": {
-                    "code": "request_too_large",
-                    "message": f"request body of {length} bytes exceeds {settings.max_request_bytes}"}})
-        if settings.api_token and request.method not in ("GET", "HEAD", "OPTIONS"):
-            from service.deps import token_ok
-
-            if not token_ok(request, settings.api_token):
-                return JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"}, content={"detail": {
-                    "code": "unauthorized", "message": "missing or wrong API token (Authorization: Bearer ...)"}})
-        return await call_next(request)
+    app.add_middleware(_GuardMiddleware, settings=settings)
 
     from service.routers import health, maps, missions, plan, robot
 
@@ -214,7 +226,7 @@ def _start(settings: Settings, backend: RobotInterface | None, zenoh_enabled: bo
         closers.append(bus.close)
         hal = backend if backend is not None else _make_backend(settings, session)
         loop_cb = LoopCallbacks()
-        loop = ControlLoop(hal, settings.control_hz, settings.stale_s, loop_cb)
+        loop = ControlLoop(hal, settings.control_hz, settings.stale_s, loop_cb, rt_priority=settings.rt_priority)
         writer = StoreWriter(store)
         maps = MapRegistry(store, settings.map_limits())
         manager = MissionManager(settings, store, writer, hal, loop, bus, maps)

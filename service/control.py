@@ -26,7 +26,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -382,6 +382,7 @@ class ControlLoop:
         control_hz: float = 50.0,
         stale_s: float = 0.3,
         callbacks: LoopCallbacks | None = None,
+        rt_priority: int = 0,
     ) -> None:
         if not (0.0 < control_hz <= 1000.0):
             raise ValueError(f"control_hz must be in (0, 1000], got {control_hz!r}")
@@ -398,6 +399,8 @@ class ControlLoop:
         self._seq = 0
         self.last_command: dict | None = None
         self.last_error: str | None = None
+        self.rt_priority = int(rt_priority)
+        self.scheduling = "default"
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -487,7 +490,29 @@ class ControlLoop:
         except Exception:  # noqa: BLE001
             log.exception("trace callback failed")
 
+    def _raise_priority(self) -> None:
+        """Best effort: real-time scheduling (SCHED_FIFO) for this thread, else a lower nice
+        value, so that the control thread gets a CPU promptly when the machine is busy (it only
+        runs for well under a millisecond a tick). Needs CAP_SYS_NICE; silently skipped without."""
+        self.scheduling = "default"
+        if self.rt_priority <= 0:
+            return
+        import os
+
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))  # 0: this thread
+            self.scheduling = f"SCHED_FIFO {self.rt_priority}"
+            return
+        except (AttributeError, OSError):
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
+            self.scheduling = "nice -10"
+        except (AttributeError, OSError):
+            pass
+
     def _main(self) -> None:
+        self._raise_priority()
         period = self.period
         next_deadline = time.monotonic()
         last_start: float | None = None

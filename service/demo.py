@@ -3,7 +3,7 @@
 Starts the simulated robot (``sim_robot --pose 200,0,0.785398``) and the controller service on
 loopback (the CONTRACT default ports when free, else free ones), sends the paper's Table 4
 mission to (7500, 7500) over REST (the map comes from the paper's scenarios, shipped as
-``service/scenarios/paper.json``), follows it with a progress bar, prints the summary, writes
+``nav/data/paper.json``), follows it with a progress bar, prints the summary, writes
 the report plot (``out/demo-report.png``) and stops both processes, also on Ctrl-C or failure.
 Exit 0 when the mission succeeded, 3 when it did not, 1 when the stack could not start.
 """
@@ -21,7 +21,7 @@ from importlib import resources
 
 def paper_scenarios() -> dict:
     """The paper's scenarios (Tables 1 to 5), as shipped inside the package."""
-    with resources.files("service.scenarios").joinpath("paper.json").open("r", encoding="utf-8") as fh:
+    with resources.files("nav").joinpath("data/paper.json").open("r", encoding="utf-8") as fh:
         return json.load(fh)
 
 

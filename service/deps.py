@@ -22,9 +22,10 @@ def get_ctx(request: Request):
     return ctx
 
 
-def token_ok(request: Request, token: str) -> bool:
-    given = request.headers.get("x-api-token")
-    auth = request.headers.get("authorization", "")
+def token_ok(headers, token: str) -> bool:
+    """``headers``: a mapping with lower-case names (request headers)."""
+    given = headers.get("x-api-token")
+    auth = headers.get("authorization", "")
     if auth.lower().startswith("bearer "):
         given = auth[7:].strip()
     return given is not None and hmac.compare_digest(given.encode(), token.encode())

@@ -40,7 +40,7 @@ Khepera IV stack running (Ctrl-C stops both):
 Try:
   curl -s {u}/health
   curl -s {u}/robot
-  khepera-nav mission submit --map service/scenarios/paper.json --scenario table-4 --goal 7500,7500 \\
+  khepera-nav mission submit --map nav/data/paper.json --scenario table-4 --goal 7500,7500 \\
       --speed 400 --url {u} --follow
   curl -s -X POST {u}/missions -H 'content-type: application/json' \\
       -d '{{"map": {{"obstacles": [{{"kind": "circle", "center": [1500, 1500], "radius": 300}}]}}, "goal": {{"x": 3000, "y": 3000}}}}'

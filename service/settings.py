@@ -97,6 +97,9 @@ class Settings(BaseSettings):
         20.0, gt=0, description="time allowed after the reference has ended to settle at the goal"
     )
     trace_hz: float = Field(10.0, gt=0, le=200, description="rate of the stored mission trace")
+    rt_priority: int = Field(
+        10, ge=0, le=99, description="SCHED_FIFO priority of the control thread when permitted (0: off)"
+    )
     switch_interval_ms: float = Field(
         0.5, gt=0, le=100, description="Python thread switch interval (the control thread's GIL latency)"
     )
@@ -210,6 +213,8 @@ _FLAGS: list[tuple[str, str, dict]] = [
      {"action": "store_const", "const": False, "help": "use the SMC's default k0 at every speed"}),
     ("--diverge-mm", "diverge_mm", {"type": float, "metavar": "MM", "help": "lateral error bound (150)"}),
     ("--goal-timeout-s", "goal_timeout_s", {"type": float, "metavar": "S", "help": "settling time allowed (20)"}),
+    ("--rt-priority", "rt_priority", {"type": int, "metavar": "N",
+                                      "help": "real-time priority of the control thread, 0 = off (10)"}),
     ("--trace-hz", "trace_hz", {"type": float, "metavar": "HZ", "help": "stored trace rate (10)"}),
     ("--state-hz", "state_hz", {"type": float, "metavar": "HZ", "help": "mission/state rate while running (5)"}),
     ("--max-obstacles", "max_obstacles", {"type": int, "metavar": "N", "help": "map limit (5000)"}),

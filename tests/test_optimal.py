@@ -331,8 +331,7 @@ def test_plain_python_path_for_small_circle_maps_agrees_with_the_vectorised_one(
     world = Map.build(obs, bounds=Bounds(-400, -400, 2400, 2400) if seed % 2 else None)
     start = free_point(rng, world, -300, 2300, 0.0, x_range=(-300, 300))
     goal = free_point(rng, world, -300, 2300, 0.0, x_range=(1700, 2300))
-    if start is None or goal is None:
-        pytest.skip("no free start/goal")
+    assert start is not None and goal is not None, "the seeded map leaves no free start or goal"
     margin = rng.choice([0.0, 10.0, 30.0])
     assert opt._is_tiny(world)
     tiny = plan(world, start, goal, "optimal", margin_mm=margin)
@@ -438,8 +437,7 @@ def test_matches_brute_force_reference(seed):
     # start on the left, goal on the right, so that the path has to thread the obstacles
     start = free_point(rng, world, -300, 2300, DELTA + 8, x_range=(-300, 100))
     goal = free_point(rng, world, -300, 2300, DELTA + 8, x_range=(1900, 2300))
-    if start is None or goal is None:
-        pytest.skip("no free start/goal")
+    assert start is not None and goal is not None, "the seeded map leaves no free start or goal"
     res = plan(world, start, goal, "optimal")
     ref = reference_length(world, start, goal, R + 0.5, R + 3.0)
     if ref is not None:

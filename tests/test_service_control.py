@@ -13,7 +13,6 @@ import time
 
 import pytest
 
-from tests.procs import JsonCollector
 from tests.test_service_support import START, first_still_after, sim_and_service, wait_terminal
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
@@ -29,9 +28,9 @@ def stack(tmp_path_factory):
         yield s
 
 
-def start_mission(stack, cruise=True, **extra) -> str:
+def start_mission(stack, cruise=True, goal=GOAL, **extra) -> str:
     stack.set_sim_pose(START)
-    r = stack.client.post("/missions", json={"map": OPEN_MAP, "goal": GOAL, "speed_mm_s": SPEED, **extra})
+    r = stack.client.post("/missions", json={"map": OPEN_MAP, "goal": goal, "speed_mm_s": SPEED, **extra})
     assert r.status_code == 201, r.text
     mid = r.json()["id"]
     wait_terminal(stack.client, mid, 10, states=("running",))
@@ -90,7 +89,7 @@ def test_second_mission_gets_409_and_preempt_replaces_it(stack):
 
 def test_pause_stops_the_robot_and_resume_completes(stack):
     odom = stack.collector("odom")
-    mid = start_mission(stack)
+    mid = start_mission(stack, goal={"x": 2000, "y": 1800})
     t0 = time.monotonic()
     r = stack.client.post(f"/missions/{mid}/pause")
     assert r.status_code == 200 and r.json()["state"] == "paused"

@@ -3,7 +3,6 @@ and a mission running when the service was killed (SIGKILL) is failed with ``int
 
 from __future__ import annotations
 
-import contextlib
 import time
 
 import httpx

@@ -225,7 +225,7 @@ def test_maps_roundtrip_and_plan_from_robot_pose(client):
 
 
 def test_mission_succeeds_with_trace_and_result(client, robot):
-    r = client.post("/missions", json={"map": MAP, "goal": {"x": 2500, "y": 2000, "theta": 1.0}, "speed_mm_s": 600})
+    r = client.post("/missions", json={"map": MAP, "goal": {"x": 2500, "y": 2000, "theta": 1.0}, "speed_mm_s": 800})
     assert r.status_code == 201, r.text
     doc = r.json()
     assert r.headers["location"] == f"/missions/{doc['id']}"
@@ -252,7 +252,7 @@ def test_mission_succeeds_with_trace_and_result(client, robot):
 
 
 def test_pause_freezes_mission_time_and_resume_finishes(client, robot):
-    mid = client.post("/missions", json={"map": MAP, "goal": [2500, 2000], "speed_mm_s": 400}).json()["id"]
+    mid = client.post("/missions", json={"map": MAP, "goal": [2500, 2000], "speed_mm_s": 700}).json()["id"]
     wait_state(client, mid, ("running",))
     time.sleep(0.5)
     r = client.post(f"/missions/{mid}/pause")

@@ -32,7 +32,6 @@ from nav.tracking import (
 from nav.tracking.smc import guard_denominator
 from nav.world import Map
 
-SCENARIOS = Path("/work/shared/scenarios/paper.json")
 PAPER_START = (200.0, 0.0, math.pi / 4)
 EMPTY = Map.build([])
 
@@ -412,16 +411,13 @@ def test_driven_clearance_and_to_dict():
 
 # -- the paper's scenarios (section 5.3: initial pose (20, 0, pi/4), here in mm) -------------------
 def paper_cases():
-    if not SCENARIOS.exists():
-        return []
-    doc = json.loads(SCENARIOS.read_text())
-    return [(sc["name"], sc["map"], tuple(g)) for sc in doc["scenarios"] for g in sc["goals"]]
+    from nav.scenarios import scenarios
+
+    return [(sc.name, sc.map_doc, tuple(g)) for sc in scenarios().values() for g in sc.goals]
 
 
 @pytest.fixture(scope="module")
 def paper_plans():
-    pytest.importorskip("nav.planners.turning_point")
-    pytest.importorskip("nav.planners.free_segments")
     from nav.planning import plan
 
     plans = {}

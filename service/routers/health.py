@@ -12,7 +12,7 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/health", summary="Liveness and robot connection")
-def health(ctx=Depends(get_ctx)) -> dict:
+async def health(ctx=Depends(get_ctx)) -> dict:
     state = ctx.hal.read()
     age = state.age_s() if state is not None else None
     fresh = age is not None and age <= ctx.settings.stale_s

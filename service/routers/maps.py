@@ -20,11 +20,11 @@ def create_map(response: Response, doc: MapDocument = Body(...), ctx=Depends(get
 
 
 @router.get("/maps", summary="Stored maps, newest first")
-def list_maps(limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0), ctx=Depends(get_ctx)) -> list[dict]:
+async def list_maps(limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0), ctx=Depends(get_ctx)) -> list[dict]:
     return ctx.maps.list(limit, offset)
 
 
 @router.get("/maps/{map_id}", summary="One stored map (a Map document with its id)",
             responses={404: {"model": ErrorBody}})
-def get_map(map_id: str, ctx=Depends(get_ctx)) -> dict:
+async def get_map(map_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.maps.get(map_id)

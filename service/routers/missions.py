@@ -34,7 +34,7 @@ def create_mission(req: MissionRequest, response: Response, ctx=Depends(get_ctx)
 
 
 @router.get("/missions", summary="Missions, newest first")
-def list_missions(
+async def list_missions(
     state: State | None = Query(None), limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
     ctx=Depends(get_ctx),
 ) -> list[dict]:
@@ -42,12 +42,12 @@ def list_missions(
 
 
 @router.get("/missions/{mission_id}", summary="The Mission document", responses=_404)
-def get_mission(mission_id: str, ctx=Depends(get_ctx)) -> dict:
+async def get_mission(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.missions.get(mission_id)
 
 
 @router.get("/missions/{mission_id}/path", summary="The mission's Path document", responses=_404)
-def get_path(mission_id: str, ctx=Depends(get_ctx)) -> dict:
+async def get_path(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.missions.path(mission_id)
 
 

@@ -20,7 +20,7 @@ def _odometry(ctx) -> dict | None:
 
 
 @router.get("/robot", summary="Connection state, last odometry, last wheel command, HAL backend")
-def robot(ctx=Depends(get_ctx)) -> dict:
+async def robot(ctx=Depends(get_ctx)) -> dict:
     odom = _odometry(ctx)
     info = ctx.hal.info()
     fresh = odom is not None and odom["age_s"] <= ctx.settings.stale_s
@@ -67,5 +67,6 @@ def set_pose(req: RobotPoseRequest, ctx=Depends(get_ctx)) -> dict:
 
 
 @router.get("/control/stats", summary="Control loop period, work time and overruns")
-def control_stats(window_s: float | None = Query(None, gt=0, le=3600), ctx=Depends(get_ctx)) -> dict:
-    return {**ctx.loop.stats.summary(window_s), "mission_active": ctx.loop.run is not None}
+async def control_stats(window_s: float | None = Query(None, gt=0, le=3600), ctx=Depends(get_ctx)) -> dict:
+    return {**ctx.loop.stats.summary(window_s), "mission_active": ctx.loop.run is not None,
+            "scheduling": ctx.loop.scheduling}

@@ -28,7 +28,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'
-	$(BIN)/python bench/bench_planners.py
+	$(BIN)/python bench/bench_planners.py --out bench/results/planners.md
+	$(BIN)/python bench/bench_zenoh_latency.py
+	$(BIN)/python bench/bench_service.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

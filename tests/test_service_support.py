@@ -21,7 +21,7 @@ from nav.world import Map
 from tests.procs import JsonCollector, free_port, managed_process, query_json, start_sim_robot, wait_for, zenoh_session
 
 SERVICE_READY = r"^khepera-service ready: (http://\S+)"
-PAPER = json.loads((Path(__file__).resolve().parents[1] / "service" / "scenarios" / "paper.json").read_text())
+PAPER = json.loads((Path(__file__).resolve().parents[1] / "nav" / "data" / "paper.json").read_text())
 START = tuple(PAPER["start"])  # (200, 0, pi/4)
 TERMINAL = ("succeeded", "failed", "canceled")
 ROBOT_RADIUS = 70.4

@@ -59,9 +59,27 @@ class ServiceContext:
     connector: Any = None
 
 
+#: POST endpoints that change nothing (no state, nothing stored, nothing moves): they stay open
+#: when an API token is set, like every GET (docs/security.md)
+OPEN_POSTS = frozenset({"/plan"})
+_READ_METHODS = ("GET", "HEAD", "OPTIONS")
+
+
+def _error(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(status_code=status, headers=headers, content={"detail": {"code": code, "message": message}})
+
+
 class _GuardMiddleware:
-    """Pure ASGI (cheaper than BaseHTTPMiddleware): refuses bodies over ``max_request_bytes``
-    (413) and, when an API token is set, mutating requests without it (401)."""
+    """Pure ASGI (cheaper than BaseHTTPMiddleware), in front of every HTTP request:
+
+    1. when an API token is set, a request that may change state (any method but GET, HEAD and
+       OPTIONS, except :data:`OPEN_POSTS`) needs ``Authorization: Bearer TOKEN`` (compared in
+       constant time, :func:`service.deps.token_ok`), else ``401 unauthorized`` with a
+       ``WWW-Authenticate: Bearer`` header; the body is not even read;
+    2. a body over ``max_request_bytes`` is refused with ``413 request_too_large``, whether it
+       announces its length (``Content-Length``) or streams in chunks: the body is read here,
+       counted, and handed on in one piece (so it is held in memory at most once, bounded).
+    """
 
     def __init__(self, app, settings: Settings) -> None:
         self.app = app
@@ -71,22 +89,52 @@ class _GuardMiddleware:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", ())}
-        length = headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > self.settings.max_request_bytes:
-            return await JSONResponse(status_code=413, content={"detail": {
-                "code": "request_too_large",
-                "message": f"request body of {length} bytes exceeds {self.settings.max_request_bytes}"}})(
-                scope, receive, send)
+        method = scope.get("method", "GET")
         token = self.settings.api_token
-        if token and scope.get("method") not in ("GET", "HEAD", "OPTIONS"):
+        if token and method not in _READ_METHODS and scope.get("path") not in OPEN_POSTS:
             from service.deps import token_ok
 
             if not token_ok(headers, token):
-                return await JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"}, content={
-                    "detail": {"code": "unauthorized",
-                               "message": "missing or wrong API token (Authorization: Bearer ...)"}})(
+                given = "authorization" in headers
+                challenge = 'Bearer realm="khepera-nav"' + (', error="invalid_token"' if given else "")
+                return await _error(401, "unauthorized",
+                                    ("wrong API token" if given else "missing API token")
+                                    + ": this request changes state and needs 'Authorization: Bearer TOKEN'",
+                                    {"WWW-Authenticate": challenge})(scope, receive, send)
+        limit = self.settings.max_request_bytes
+        length = headers.get("content-length")
+        if length is not None and length.strip().isdigit() and int(length) > limit:
+            return await _error(413, "request_too_large",
+                                f"request body of {int(length)} bytes exceeds the limit of {limit} bytes "
+                                "(max_request_bytes)")(scope, receive, send)
+        if method in _READ_METHODS and length is None and "transfer-encoding" not in headers:
+            return await self.app(scope, receive, send)
+        # read the body (chunked or not), counting
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # the client went away
+                return None
+            body = message.get("body", b"")
+            size += len(body)
+            if size > limit:
+                return await _error(413, "request_too_large",
+                                    f"request body exceeds the limit of {limit} bytes (max_request_bytes)")(
                     scope, receive, send)
-        return await self.app(scope, receive, send)
+            chunks.append(body)
+            if not message.get("more_body", False):
+                break
+        replayed = False
+
+        async def replay():
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        return await self.app(scope, replay, send)
 
 
 def _json_safe(value: Any) -> Any:
@@ -207,6 +255,14 @@ def create_app(settings: Settings | None = None, *, backend: RobotInterface | No
 
     for r in (health, maps, plan, missions, robot):
         app.include_router(r.router)
+
+    # the live dashboard: the page at /, its static files, /scenarios, /ui/config, /ws/live
+    from fastapi.staticfiles import StaticFiles
+
+    from service.routers import live
+
+    app.include_router(live.router)
+    app.mount("/static", StaticFiles(directory=live.STATIC_DIR), name="static")
     return app
 
 

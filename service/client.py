@@ -2,7 +2,11 @@
 
     khepera-nav mission submit --map FILE --goal X,Y[,THETA] [--scenario NAME] [--planner NAME]
         [--speed MM_S] [--tolerance MM] [--preempt] [--url http://127.0.0.1:8000] [--follow] [--json]
-    khepera-nav mission report ID --plot OUT.png [--url URL]
+        [--token TOKEN]
+    khepera-nav mission report ID --plot OUT.png [--url URL] [--token TOKEN]
+
+``--token`` (default: the ``KHEPERA_API_TOKEN`` environment variable) is sent as
+``Authorization: Bearer TOKEN``, for a service started with ``--api-token``.
 
 ``--map`` takes a Map document, or a file of scenarios such as the paper's (then ``--scenario``
 picks one; ``--goal`` may be left out to use the scenario's first goal).
@@ -195,8 +199,19 @@ def print_summary(doc: dict, console=None) -> None:
 
 
 # -- the subcommands ------------------------------------------------------------------------------------
-def _client(url: str, timeout: float = 10.0) -> httpx.Client:
-    return httpx.Client(base_url=url.rstrip("/"), timeout=timeout)
+def _token(args: argparse.Namespace) -> str | None:
+    """``--token``, else ``$KHEPERA_API_TOKEN`` (the variable the service reads too), else None."""
+    import os
+
+    token = getattr(args, "token", None)
+    if token is None:
+        token = os.environ.get("KHEPERA_API_TOKEN") or None
+    return token
+
+
+def _client(url: str, timeout: float = 10.0, token: str | None = None) -> httpx.Client:
+    headers = {"Authorization": f"Bearer {token}"} if token else None
+    return httpx.Client(base_url=url.rstrip("/"), timeout=timeout, headers=headers)
 
 
 def submit_main(args: argparse.Namespace) -> int:
@@ -218,7 +233,7 @@ def submit_main(args: argparse.Namespace) -> int:
                 body[field] = value
         if getattr(args, "preempt", False):
             body["preempt"] = True
-        with _client(args.url) as client:
+        with _client(args.url, token=_token(args)) as client:
             doc = request(client, "POST", "/missions", json=body)
             if not args.follow:
                 if args.json:
@@ -276,7 +291,7 @@ def write_report(doc: dict, path: dict | None, trace: dict, map_doc: dict | None
 def report_main(args: argparse.Namespace) -> int:
     """``mission report ID --plot OUT.png``; returns the exit code."""
     try:
-        with _client(args.url) as client:
+        with _client(args.url, token=_token(args)) as client:
             doc, path, trace, map_doc = fetch_report(client, args.id)
         out = write_report(doc, path, trace, map_doc, args.plot)
         print(f"wrote {out} (mission {doc['id']}, {doc['state']}, {len(trace.get('t', []))} trace samples)")
@@ -308,11 +323,14 @@ def add_mission_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--url", default=DEFAULT_URL, help=f"service URL (default {DEFAULT_URL})")
     s.add_argument("--follow", action="store_true", help="show progress until the mission ends, then a summary")
     s.add_argument("--json", action="store_true", help="print the Mission document as JSON")
+    s.add_argument("--token", default=None, metavar="TOKEN",
+                   help="API token of the service (default $KHEPERA_API_TOKEN), sent as 'Authorization: Bearer'")
     s.set_defaults(func=submit_main)
     r = sub.add_parser("report", help="plot a mission's driven trajectory and errors")
     r.add_argument("id", metavar="ID", help="mission id")
     r.add_argument("--plot", required=True, metavar="OUT.png", help="image file to write")
     r.add_argument("--url", default=DEFAULT_URL, help=f"service URL (default {DEFAULT_URL})")
+    r.add_argument("--token", default=None, metavar="TOKEN", help="API token (default $KHEPERA_API_TOKEN)")
     r.set_defaults(func=report_main)
     return mission
 

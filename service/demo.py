@@ -70,7 +70,9 @@ def main(argv: list[str] | None = None) -> int:
             with stack:
                 console.print(f"service ready: {stack.url} (API docs {stack.url}/docs), zenoh "
                               f"{stack.service_endpoint}; robot connected")
-                with httpx.Client(base_url=stack.url, timeout=10.0) as client:
+                token = os.environ.get("KHEPERA_API_TOKEN")  # the service inherits it too
+                auth = {"Authorization": f"Bearer {token}"} if token else None
+                with httpx.Client(base_url=stack.url, timeout=10.0, headers=auth) as client:
                     body = {"map": sc["map"], "goal": {"x": gx, "y": gy}, "speed_mm_s": args.speed}
                     doc = request(client, "POST", "/missions", json=body)
                     console.print(f"mission {doc['id']}: {sc['map'].get('name', args.scenario)} from "

@@ -1,13 +1,14 @@
 """Request-scoped access to the service's state, and the API token hook.
 
-Handlers take ``ctx: ServiceContext = Depends(get_ctx)``. The token check (issue 5 will extend
-it) is applied to every mutating request by the middleware in :mod:`service.app` when
-``--api-token`` / ``KHEPERA_API_TOKEN`` is set: ``Authorization: Bearer TOKEN`` or
-``X-API-Token: TOKEN``.
+Handlers take ``ctx: ServiceContext = Depends(get_ctx)``. The token check is applied to every
+request that may change state by the middleware in :mod:`service.app` when ``--api-token`` /
+``KHEPERA_API_TOKEN`` is set: the request must carry ``Authorization: Bearer TOKEN``
+(docs/security.md).
 """
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 
 from fastapi import Request
@@ -23,9 +24,16 @@ def get_ctx(request: Request):
 
 
 def token_ok(headers, token: str) -> bool:
-    """``headers``: a mapping with lower-case names (request headers)."""
-    given = headers.get("x-api-token")
-    auth = headers.get("authorization", "")
-    if auth.lower().startswith("bearer "):
-        given = auth[7:].strip()
-    return given is not None and hmac.compare_digest(given.encode(), token.encode())
+    """Does a request carry ``Authorization: Bearer <token>``? ``headers``: a mapping with
+    lower-case names. Constant time: both sides are hashed to 32 bytes first, so that
+    :func:`hmac.compare_digest` sees equal lengths and the time does not depend on how much
+    of the token (or its length) a guess got right."""
+    auth = headers.get("authorization")
+    if not auth:
+        return False
+    scheme, _, given = auth.strip().partition(" ")
+    if scheme.lower() != "bearer":
+        return False
+    want = hashlib.sha256(token.encode("utf-8")).digest()
+    got = hashlib.sha256(given.strip().encode("utf-8", "surrogateescape")).digest()
+    return hmac.compare_digest(got, want)

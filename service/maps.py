@@ -40,14 +40,22 @@ class MapRegistry:
             while len(self._cache) > self.cache_size:
                 self._cache.popitem(last=False)
 
+    def parse(self, doc: Any) -> tuple[str, Map]:
+        """Validate a Map document without storing it: (its id, the world)."""
+        world = map_from_doc(doc, self.limits)
+        return map_id_of(world.to_dict()), world
+
     def add(self, doc: Any) -> tuple[dict, Map]:
         """Validate and store a Map document: (the stored map's document, the world)."""
-        world = map_from_doc(doc, self.limits)
+        map_id, world = self.parse(doc)
+        return self.put(map_id, world), world
+
+    def put(self, map_id: str, world: Map) -> dict:
+        """Store a parsed map (see :meth:`parse`); the stored map's document."""
         normalised = world.to_dict()
-        map_id = map_id_of(normalised)
         row = self.store.put_map(map_id, normalised)
         self._remember(map_id, world)
-        return self._doc(map_id, row["name"], row["created_at"], normalised), world
+        return self._doc(map_id, row["name"], row["created_at"], normalised)
 
     def world(self, map_id: str) -> Map:
         with self._lock:
@@ -62,9 +70,13 @@ class MapRegistry:
         self._remember(map_id, world)
         return world
 
-    def resolve(self, doc: dict | None, map_id: str | None) -> tuple[str, Map]:
-        """The (map id, world) of a request's ``map`` or ``map_id`` (inline maps are stored)."""
+    def resolve(self, doc: dict | None, map_id: str | None, persist: bool = True) -> tuple[str, Map]:
+        """The (map id, world) of a request's ``map`` or ``map_id``. Inline maps are stored
+        unless ``persist`` is False (then the caller stores it with :meth:`put` once the request
+        is accepted, or never: ``POST /plan`` stores nothing)."""
         if doc is not None:
+            if not persist:
+                return self.parse(doc)
             stored, world = self.add(doc)
             return stored["id"], world
         if map_id is None:  # pragma: no cover - the schema requires one of them

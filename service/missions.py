@@ -242,7 +242,8 @@ class MissionManager:
         margin = float(req.margin_mm if req.margin_mm is not None else s.default_margin_mm)
         controller = req.controller or s.controller
         goal = (float(req.goal.x), float(req.goal.y))
-        map_id, world = self.maps.resolve(req.map, req.map_id)
+        # an inline map is stored only once the mission is accepted (a refused request leaves nothing)
+        map_id, world = self.maps.resolve(req.map, req.map_id, persist=False)
         state = self._fresh_state()
         try:
             check_endpoints(world, self.robot, (state.x, state.y), goal)
@@ -258,6 +259,9 @@ class MissionManager:
                     raise ApiError(409, "mission_active",
                                    f"mission {self._active} is {active.state if active else 'active'}; "
                                    "cancel it first or ask to preempt it")
+            if req.map is not None:  # accepted: now the inline map is stored
+                self.maps.put(map_id, world)
+            if self._active is not None:
                 preempted = self._stop_active_locked("canceled", "preempted", "preempted by a new mission")
             mid = "m-" + uuid.uuid4().hex[:16]
             rec = MissionRecord(

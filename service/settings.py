@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -55,6 +56,9 @@ def _split_list(value: Any) -> Any:
 
 Endpoints = Annotated[list[str] | None, NoDecode]
 
+#: the characters of an RFC 6750 bearer token (b64token)
+_TOKEN_RE = re.compile(r"[A-Za-z0-9\-._~+/]+=*")
+
 
 class Settings(BaseSettings):
     """Everything the service can be told (see the module docstring for the layering)."""
@@ -64,7 +68,10 @@ class Settings(BaseSettings):
     # -- HTTP ----------------------------------------------------------------------------
     host: str = Field("127.0.0.1", description="address the REST API binds to")
     port: int = Field(8000, ge=0, le=65535, description="REST port (0: any free port)")
-    api_token: str | None = Field(None, description="when set, mutating requests need 'Authorization: Bearer TOKEN'")
+    api_token: str | None = Field(
+        None, repr=False,
+        description="when set, requests that change state need 'Authorization: Bearer TOKEN' (reads stay open)",
+    )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "warning"
 
     # -- robot / HAL -----------------------------------------------------------------------
@@ -122,6 +129,18 @@ class Settings(BaseSettings):
     @classmethod
     def _lists(cls, v: Any) -> Any:
         return _split_list(v)
+
+    @field_validator("api_token")
+    @classmethod
+    def _token(cls, v: str | None) -> str | None:
+        # an empty token (e.g. ``--api-token "$UNSET"``) would silently leave the API open: refuse it
+        if v is None:
+            return v
+        if not v:
+            raise ValueError("the API token must not be empty (leave it out to run without one)")
+        if not _TOKEN_RE.fullmatch(v):
+            raise ValueError("the API token may only hold letters, digits and - . _ ~ + / (then = padding)")
+        return v
 
     @field_validator("initial_pose", mode="before")
     @classmethod
@@ -220,7 +239,10 @@ _FLAGS: list[tuple[str, str, dict]] = [
     ("--max-obstacles", "max_obstacles", {"type": int, "metavar": "N", "help": "map limit (5000)"}),
     ("--max-points-per-polygon", "max_points_per_polygon", {"type": int, "metavar": "N", "help": "map limit (1000)"}),
     ("--max-total-points", "max_total_points", {"type": int, "metavar": "N", "help": "map limit (100000)"}),
-    ("--api-token", "api_token", {"metavar": "TOKEN", "help": "require this bearer token on mutating requests"}),
+    ("--max-request-bytes", "max_request_bytes", {"type": int, "metavar": "N",
+                                                   "help": "largest request body accepted (16777216)"}),
+    ("--api-token", "api_token", {"metavar": "TOKEN",
+                                  "help": "require 'Authorization: Bearer TOKEN' on requests that change state"}),
     ("--log-level", "log_level", {"metavar": "LEVEL", "help": "uvicorn log level (warning)"}),
 ]
 

@@ -31,9 +31,10 @@ def scenario(name: str) -> dict:
     return next(s for s in PAPER["scenarios"] if s["name"] == name)
 
 
-def service_cmd(http_port: int, zenoh_port: int, db: str, connect: list[str], extra=()) -> list[str]:
-    cmd = [sys.executable, "-m", "service", "--port", str(http_port), "--listen", f"tcp/127.0.0.1:{zenoh_port}",
-           "--db", db]
+def service_cmd(http_port: int, zenoh_port: int, db: str, connect: list[str], extra=(),
+                zenoh_scheme: str = "tcp") -> list[str]:
+    cmd = [sys.executable, "-m", "service", "--port", str(http_port), "--listen",
+           f"{zenoh_scheme}/127.0.0.1:{zenoh_port}", "--db", db]
     for ep in connect:
         cmd += ["--connect", ep]
     return [*cmd, *extra]
@@ -41,12 +42,14 @@ def service_cmd(http_port: int, zenoh_port: int, db: str, connect: list[str], ex
 
 @contextlib.contextmanager
 def start_service(db: str, connect: list[str], extra=(), http_port: int | None = None,
-                  zenoh_port: int | None = None, timeout: float = 20.0):
-    """A running service; yields (proc, base_url, zenoh_port)."""
+                  zenoh_port: int | None = None, timeout: float = 20.0, env: dict | None = None,
+                  zenoh_scheme: str = "tcp"):
+    """A running service; yields (proc, base_url, zenoh_port). ``zenoh_scheme``: of its Zenoh
+    listen endpoint (``tls`` with a ``--zenoh-config`` holding the certificates)."""
     http_port = http_port or free_port()
     zenoh_port = zenoh_port or free_port()
-    with managed_process(service_cmd(http_port, zenoh_port, db, connect, extra), SERVICE_READY, timeout,
-                         term_timeout=8.0) as proc:
+    with managed_process(service_cmd(http_port, zenoh_port, db, connect, extra, zenoh_scheme), SERVICE_READY,
+                         timeout, term_timeout=8.0, env=env) as proc:
         yield proc, proc.ready_match.group(1), zenoh_port
 
 
@@ -89,14 +92,23 @@ class Stack:
 
 
 @contextlib.contextmanager
-def sim_and_service(tmp_path, sim_args=(), service_args=(), db_name="k.db"):
-    sim_port = free_port()
+def sim_and_service(tmp_path, sim_args=(), service_args=(), db_name="k.db", *, sim_port: int | None = None,
+                    connect: list[str] | None = None, observe: tuple[str, ...] = ("sim", "service"),
+                    env: dict | None = None, headers: dict | None = None):
+    """sim_robot (at the paper's start pose) + the service connected to it + an observer.
+
+    ``sim_port``: sim_robot's Zenoh port (default: a free one); ``connect``: the service's
+    Zenoh connect endpoints (default: sim_robot's; e.g. a :class:`tests.netfault.PausableProxy`
+    in between); ``observe``: whom the observer session connects to ("sim", "service");
+    ``env``: the service's extra environment; ``headers``: the REST client's default headers."""
+    sim_port = sim_port or free_port()
     with contextlib.ExitStack() as es:
         sim = es.enter_context(start_sim_robot(sim_port, ["--pose", ",".join(map(str, START)), *sim_args]))
         svc, url, zport = es.enter_context(
-            start_service(str(tmp_path / db_name), [f"tcp/127.0.0.1:{sim_port}"], service_args))
-        client = es.enter_context(httpx.Client(base_url=url, timeout=10.0))
-        session = es.enter_context(zenoh_session([sim_port, zport]))
+            start_service(str(tmp_path / db_name), connect or [f"tcp/127.0.0.1:{sim_port}"], service_args, env=env))
+        client = es.enter_context(httpx.Client(base_url=url, timeout=10.0, headers=headers))
+        ports = [p for who, p in (("sim", sim_port), ("service", zport)) if who in observe]
+        session = es.enter_context(zenoh_session(ports))
         wait_connected(client)
         stack = Stack(sim_port, url, zport, client, session, sim, svc)
         try:
@@ -133,3 +145,75 @@ def first_still_after(collector: JsonCollector, t0: float, limit_mm_s: float = 1
         if t >= t0 and abs(doc["vl"]) < limit_mm_s and abs(doc["vr"]) < limit_mm_s:
             return t
     return None
+
+
+# -- fault and load tests (issue 5) ------------------------------------------------------------------
+OPEN_MAP = {"name": "open", "obstacles": [{"id": "far", "kind": "circle", "center": [-3000, -3000], "radius": 100}]}
+FAR_GOAL = {"x": 4200, "y": 4000}  # ~5.6 m straight ahead of the start pose
+
+
+def figure(name: str, value: float, unit: str = "ms", note: str = "") -> None:
+    """Print one measured figure (collected by ``bench/reliability_figures.py`` from ``pytest -s``)."""
+    print(f"\nFIGURE {name} = {value:.1f} {unit}{(' (' + note + ')') if note else ''}", flush=True)
+
+
+def start_cruising(stack: Stack, speed: float = 400.0, goal=FAR_GOAL, world=OPEN_MAP, timeout: float = 5.0) -> str:
+    """Start a mission from the paper's start pose and wait until both wheels are at cruise speed
+    (seen on the sim's own odometry); returns the mission id."""
+    stack.set_sim_pose(START)
+    r = stack.client.post("/missions", json={"map": world, "goal": goal, "speed_mm_s": speed})
+    assert r.status_code == 201, r.text
+    mid = r.json()["id"]
+    wait_terminal(stack.client, mid, 10, states=("running",))
+    odom = stack.collector("odom")
+    assert odom.wait_until(lambda d: abs(d["vl"]) > 0.95 * speed and abs(d["vr"]) > 0.95 * speed, timeout,
+                           since=time.monotonic()), odom.latest()
+    return mid
+
+
+def samples_after(collector: JsonCollector, t0: float) -> list[tuple[float, dict]]:
+    """(local receive time, payload) of every sample received after ``t0``."""
+    with collector._lock:  # noqa: SLF001
+        return [(t, d) for t, _, d in collector.samples if t >= t0]
+
+
+def last_sample_before(collector: JsonCollector, t0: float) -> tuple[float, dict] | None:
+    with collector._lock:  # noqa: SLF001
+        before = [(t, d) for t, _, d in collector.samples if t < t0]
+    return before[-1] if before else None
+
+
+def listening_sockets(pid: int) -> list[tuple[str, int]]:
+    """(address, port) of every listening TCP socket (IPv4 and IPv6) the process ``pid`` holds,
+    from ``/proc`` (Linux)."""
+    import os
+
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    out = []
+    for table, v6 in (("tcp", False), ("tcp6", True)):
+        with contextlib.suppress(OSError), open(f"/proc/{pid}/net/{table}") as fh:
+            next(fh)
+            for line in fh:
+                f = line.split()
+                local, state, inode = f[1], f[3], f[9]
+                if state != "0A" or inode not in inodes:  # 0A: LISTEN
+                    continue
+                addr_hex, port_hex = local.split(":")
+                out.append((_proc_addr(addr_hex, v6), int(port_hex, 16)))
+    return out
+
+
+def _proc_addr(hexaddr: str, v6: bool) -> str:
+    import ipaddress
+    import struct
+
+    raw = bytes.fromhex(hexaddr)
+    if not v6:
+        return str(ipaddress.IPv4Address(struct.pack("<I", struct.unpack(">I", raw)[0])))
+    words = struct.unpack("<4I", raw)
+    return str(ipaddress.IPv6Address(b"".join(struct.pack(">I", w) for w in words)))

@@ -22,7 +22,7 @@ router = APIRouter(tags=["plan"])
 )
 def plan_path(req: PlanRequest, ctx=Depends(get_ctx)) -> dict:
     planner = check_planner(req.planner)
-    _, world = ctx.maps.resolve(req.map, req.map_id)
+    _, world = ctx.maps.resolve(req.map, req.map_id, persist=False)  # plan changes nothing
     if req.start is not None:
         start = (req.start.x, req.start.y)
     else:

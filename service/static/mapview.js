@@ -1,0 +1,403 @@
+/* The map view: a canvas in world millimetres (x right, y up) with pan, zoom, a grid with mm
+   labels on the axes and a scale bar. Draws the map, the planner's output (dangerous circles,
+   free segments, path), the goal, the robot and its trail. No dependencies. */
+"use strict";
+
+(function () {
+  const COLORS = {
+    grid: "#eef1f5", gridMajor: "#dfe4ea", axis: "#b5bfcc", label: "#738091",
+    obstacleFill: "#d3d9e2", obstacleLine: "#7d8a9c", obstacleText: "#4a5567",
+    bounds: "#94a0b1",
+    danger: "#ea8a0c", dangerFill: "rgba(234, 138, 12, 0.07)",
+    segSafe: "#16a34a", segBad: "#dc2626",
+    path: "#2563eb", preview: "#7c5cf0", turning: "#1e3a8a",
+    trail: "#0d9488", reference: "#0f172a",
+    goal: "#db2777", paperGoal: "#c2c9d3", start: "#64748b",
+    robotFill: "#f8b84a", robotLine: "#7c4a03",
+  };
+
+  function niceStep(raw) {
+    const p = Math.pow(10, Math.floor(Math.log10(raw)));
+    for (const m of [1, 2, 5, 10]) if (m * p >= raw) return m * p;
+    return 10 * p;
+  }
+
+  function fmtMm(v) {
+    if (Math.abs(v) < 1e-9) return "0";
+    return String(Math.round(v));
+  }
+
+  class MapView {
+    constructor(canvas) {
+      this.canvas = canvas;
+      this.ctx = canvas.getContext("2d");
+      this.cx = 1500; this.cy = 1500; this.scale = 0.12; // px per mm
+      this.w = 0; this.h = 0; this.dpr = 1;
+      this.map = null; this.path = null; this.preview = null;
+      this.goal = null; this.paperGoals = []; this.start = null;
+      this.robot = null; this.robotRadius = 70.4; this.reference = null; this.tolerance = 20;
+      this.trail = [];
+      this.follow = false;
+      this.onClick = null;
+      this._dirty = true;
+      this._drag = null;
+      this._resize();
+      new ResizeObserver(() => { this._resize(); }).observe(canvas);
+      this._bindEvents();
+      const loop = () => { if (this._dirty) { this._dirty = false; this.draw(); } requestAnimationFrame(loop); };
+      requestAnimationFrame(loop);
+    }
+
+    // -- coordinates (CSS pixels relative to the canvas) ------------------------------------------
+    toScreen(x, y) { return [this.w / 2 + (x - this.cx) * this.scale, this.h / 2 - (y - this.cy) * this.scale]; }
+    toWorld(sx, sy) { return [this.cx + (sx - this.w / 2) / this.scale, this.cy - (sy - this.h / 2) / this.scale]; }
+    /* viewport (client) pixels, for tests and tools: page.mouse.click(p.x, p.y) */
+    worldToClient(x, y) {
+      const r = this.canvas.getBoundingClientRect();
+      const [sx, sy] = this.toScreen(x, y);
+      return { x: r.left + sx, y: r.top + sy };
+    }
+    clientToWorld(cx, cy) {
+      const r = this.canvas.getBoundingClientRect();
+      const [x, y] = this.toWorld(cx - r.left, cy - r.top);
+      return { x, y };
+    }
+
+    redraw() { this._dirty = true; }
+
+    _resize() {
+      const r = this.canvas.getBoundingClientRect();
+      this.dpr = window.devicePixelRatio || 1;
+      this.w = Math.max(r.width, 1); this.h = Math.max(r.height, 1);
+      this.canvas.width = Math.round(this.w * this.dpr);
+      this.canvas.height = Math.round(this.h * this.dpr);
+      this.redraw();
+    }
+
+    // -- view --------------------------------------------------------------------------------------
+    zoomAt(factor, sx, sy) {
+      const [wx, wy] = this.toWorld(sx, sy);
+      this.scale = Math.min(Math.max(this.scale * factor, 0.005), 20);
+      // keep the world point under the cursor in place
+      this.cx = wx - (sx - this.w / 2) / this.scale;
+      this.cy = wy + (sy - this.h / 2) / this.scale;
+      this.redraw();
+    }
+
+    fitBox(xmin, ymin, xmax, ymax, pad = 0.08) {
+      const dx = Math.max(xmax - xmin, 500), dy = Math.max(ymax - ymin, 500);
+      this.cx = (xmin + xmax) / 2; this.cy = (ymin + ymax) / 2;
+      const left = 40, bottom = 26; // room for the axis labels
+      this.scale = Math.min((this.w - left) / (dx * (1 + 2 * pad)), (this.h - bottom) / (dy * (1 + 2 * pad)));
+      this.cx -= (left / 2) / this.scale; this.cy -= (bottom / 2) / this.scale;
+      this.redraw();
+    }
+
+    /* everything worth seeing: bounds, obstacles, start, goals, robot, path */
+    fit() {
+      const xs = [], ys = [];
+      const add = (x, y, r = 0) => { xs.push(x - r, x + r); ys.push(y - r, y + r); };
+      const m = this.map;
+      if (m && m.bounds) { add(m.bounds.xmin, m.bounds.ymin); add(m.bounds.xmax, m.bounds.ymax); }
+      if (m) for (const ob of m.obstacles || []) {
+        if (ob.kind === "circle" || ob.center) add(ob.center[0], ob.center[1], ob.radius || 0);
+        else for (const p of ob.points || []) add(p[0], p[1]);
+      }
+      if (this.start) add(this.start[0], this.start[1], 150);
+      for (const g of this.paperGoals) add(g[0], g[1], 150);
+      if (this.goal) add(this.goal[0], this.goal[1], 150);
+      if (this.robot) add(this.robot.x, this.robot.y, 250);
+      if (!xs.length) { add(0, 0, 2000); }
+      this.fitBox(Math.min(...xs), Math.min(...ys), Math.max(...xs), Math.max(...ys));
+    }
+
+    // -- input -------------------------------------------------------------------------------------
+    _bindEvents() {
+      const c = this.canvas;
+      c.addEventListener("pointerdown", (e) => {
+        if (e.button !== 0) return;
+        c.setPointerCapture(e.pointerId);
+        this._drag = { x: e.clientX, y: e.clientY, cx: this.cx, cy: this.cy, moved: false };
+      });
+      c.addEventListener("pointermove", (e) => {
+        const d = this._drag;
+        if (!d) return;
+        const dx = e.clientX - d.x, dy = e.clientY - d.y;
+        if (!d.moved && Math.hypot(dx, dy) > 4) { d.moved = true; c.classList.add("dragging"); }
+        if (d.moved) {
+          this.cx = d.cx - dx / this.scale; this.cy = d.cy + dy / this.scale;
+          this.follow = false;
+          this.redraw();
+        }
+      });
+      const end = (e) => {
+        const d = this._drag;
+        this._drag = null;
+        c.classList.remove("dragging");
+        if (d && !d.moved && e.type === "pointerup" && this.onClick) {
+          const p = this.clientToWorld(e.clientX, e.clientY);
+          this.onClick(this._snap(p.x, p.y, e.clientX, e.clientY));
+        }
+      };
+      c.addEventListener("pointerup", end);
+      c.addEventListener("pointercancel", end);
+      c.addEventListener("wheel", (e) => {
+        e.preventDefault();
+        const r = c.getBoundingClientRect();
+        this.zoomAt(Math.exp(-e.deltaY * 0.0015), e.clientX - r.left, e.clientY - r.top);
+      }, { passive: false });
+    }
+
+    /* a click within 8 px of one of the scenario's goals picks that goal exactly */
+    _snap(x, y, clientX, clientY) {
+      for (const g of this.paperGoals) {
+        const p = this.worldToClient(g[0], g[1]);
+        if (Math.hypot(p.x - clientX, p.y - clientY) <= 8) return { x: g[0], y: g[1], snapped: true };
+      }
+      return { x: Math.round(x), y: Math.round(y), snapped: false };
+    }
+
+    // -- drawing -----------------------------------------------------------------------------------
+    draw() {
+      const g = this.ctx;
+      if (this.follow && this.robot) { this.cx = this.robot.x; this.cy = this.robot.y; }
+      g.setTransform(this.dpr, 0, 0, this.dpr, 0, 0);
+      g.clearRect(0, 0, this.w, this.h);
+      g.fillStyle = "#fbfcfd"; g.fillRect(0, 0, this.w, this.h);
+      this._grid(g);
+      this._bounds(g);
+      const shown = this.path || this.preview;
+      if (shown) this._freeSegments(g, shown);
+      this._obstacles(g);
+      if (shown) this._dangerCircles(g, shown);
+      if (this.preview && this.preview !== this.path) this._path(g, this.preview, COLORS.preview, [9, 6], 2.5);
+      if (this.path) this._path(g, this.path, COLORS.path, [], 3);
+      if (shown) this._turningPoints(g, shown);
+      this._trail(g);
+      this._goals(g);
+      this._reference(g);
+      this._robot(g);
+      this._axes(g);
+      this._scaleBar(g);
+    }
+
+    _grid(g) {
+      const step = niceStep(70 / this.scale);
+      const [x0, y1] = this.toWorld(0, 0), [x1, y0] = this.toWorld(this.w, this.h);
+      g.lineWidth = 1;
+      for (let x = Math.floor(x0 / step) * step; x <= x1; x += step) {
+        const sx = Math.round(this.toScreen(x, 0)[0]) + 0.5;
+        g.strokeStyle = Math.abs(x) < 1e-6 ? COLORS.axis : (Math.round(x / step) % 5 === 0 ? COLORS.gridMajor : COLORS.grid);
+        g.beginPath(); g.moveTo(sx, 0); g.lineTo(sx, this.h); g.stroke();
+      }
+      for (let y = Math.floor(y0 / step) * step; y <= y1; y += step) {
+        const sy = Math.round(this.toScreen(0, y)[1]) + 0.5;
+        g.strokeStyle = Math.abs(y) < 1e-6 ? COLORS.axis : (Math.round(y / step) % 5 === 0 ? COLORS.gridMajor : COLORS.grid);
+        g.beginPath(); g.moveTo(0, sy); g.lineTo(this.w, sy); g.stroke();
+      }
+      this._gridStep = step;
+    }
+
+    /* tick labels along the bottom and left edges, in mm */
+    _axes(g) {
+      const step = this._gridStep; // at least 70 px apart
+      const [x0, y1] = this.toWorld(0, 0), [x1, y0] = this.toWorld(this.w, this.h);
+      g.save();
+      g.fillStyle = "rgba(255,255,255,0.88)";
+      g.fillRect(0, this.h - 20, this.w, 20);
+      g.fillRect(0, 0, 44, this.h - 20);
+      g.font = "11px system-ui, sans-serif";
+      g.fillStyle = COLORS.label;
+      g.textAlign = "center"; g.textBaseline = "middle";
+      for (let x = Math.ceil(x0 / step) * step; x <= x1; x += step) {
+        const sx = this.toScreen(x, 0)[0];
+        if (sx < 60 || sx > this.w - 30) continue;
+        g.fillText(fmtMm(x), sx, this.h - 10);
+      }
+      g.textAlign = "right";
+      for (let y = Math.ceil(y0 / step) * step; y <= y1; y += step) {
+        const sy = this.toScreen(0, y)[1];
+        if (sy < 12 || sy > this.h - 30) continue;
+        g.fillText(fmtMm(y), 40, sy);
+      }
+      g.font = "600 11px system-ui, sans-serif";
+      g.textAlign = "center"; g.fillStyle = "#4a5567";
+      g.fillText("mm", 22, this.h - 10);
+      g.restore();
+    }
+
+    _scaleBar(g) {
+      const target = 120 / this.scale;
+      const len = niceStep(target) > target * 1.4 ? niceStep(target) / 2 : niceStep(target);
+      const px = len * this.scale;
+      const x = 58, y = this.h - 34;
+      g.save();
+      g.fillStyle = "rgba(255,255,255,0.9)";
+      g.fillRect(x - 8, y - 18, px + 16, 26);
+      g.strokeStyle = "#1f2937"; g.lineWidth = 2;
+      g.beginPath(); g.moveTo(x, y - 5); g.lineTo(x, y); g.lineTo(x + px, y); g.lineTo(x + px, y - 5); g.stroke();
+      g.fillStyle = "#1f2937"; g.font = "600 11px system-ui, sans-serif"; g.textAlign = "center"; g.textBaseline = "bottom";
+      g.fillText(len >= 1000 ? `${len / 1000} m (${len} mm)` : `${len} mm`, x + px / 2, y - 5);
+      g.restore();
+    }
+
+    _bounds(g) {
+      const b = this.map && this.map.bounds;
+      if (!b) return;
+      const [ax, ay] = this.toScreen(b.xmin, b.ymax), [bx, by] = this.toScreen(b.xmax, b.ymin);
+      g.save(); g.setLineDash([6, 4]); g.strokeStyle = COLORS.bounds; g.lineWidth = 1.5;
+      g.strokeRect(ax, ay, bx - ax, by - ay); g.restore();
+    }
+
+    _obstacles(g) {
+      if (!this.map) return;
+      g.save();
+      g.lineWidth = 1.2;
+      (this.map.obstacles || []).forEach((ob, i) => {
+        g.fillStyle = COLORS.obstacleFill; g.strokeStyle = COLORS.obstacleLine;
+        g.beginPath();
+        let lx, ly;
+        if (ob.kind === "circle" || (ob.center && ob.radius !== undefined)) {
+          const [sx, sy] = this.toScreen(ob.center[0], ob.center[1]);
+          g.arc(sx, sy, Math.max(ob.radius * this.scale, 1), 0, 2 * Math.PI);
+          lx = sx; ly = sy;
+        } else {
+          const pts = ob.points || [];
+          pts.forEach((p, k) => { const [sx, sy] = this.toScreen(p[0], p[1]); k ? g.lineTo(sx, sy) : g.moveTo(sx, sy); });
+          g.closePath();
+          const n = Math.max(pts.length, 1);
+          [lx, ly] = this.toScreen(pts.reduce((s, p) => s + p[0], 0) / n, pts.reduce((s, p) => s + p[1], 0) / n);
+        }
+        g.fill(); g.stroke();
+        const label = ob.id !== undefined && ob.id !== null ? String(ob.id) : String(i);
+        if (this.scale * 400 > 14) {
+          g.fillStyle = COLORS.obstacleText; g.font = "600 12px system-ui, sans-serif";
+          g.textAlign = "center"; g.textBaseline = "middle"; g.fillText(label, lx, ly);
+        }
+      });
+      g.restore();
+    }
+
+    _dangerCircles(g, doc) {
+      g.save();
+      g.setLineDash([5, 4]); g.lineWidth = 1.8; g.strokeStyle = COLORS.danger; g.fillStyle = COLORS.dangerFill;
+      for (const c of doc.danger_circles || []) {
+        const [sx, sy] = this.toScreen(c.center[0], c.center[1]);
+        g.beginPath(); g.arc(sx, sy, Math.max(c.radius * this.scale, 2), 0, 2 * Math.PI); g.fill(); g.stroke();
+      }
+      g.restore();
+    }
+
+    _freeSegments(g, doc) {
+      g.save(); g.lineWidth = 3; g.lineCap = "round";
+      for (const s of doc.free_segments || []) {
+        const [ax, ay] = this.toScreen(s.a[0], s.a[1]), [bx, by] = this.toScreen(s.b[0], s.b[1]);
+        g.strokeStyle = s.safe ? COLORS.segSafe : COLORS.segBad;
+        g.globalAlpha = 0.85;
+        g.beginPath(); g.moveTo(ax, ay); g.lineTo(bx, by); g.stroke();
+      }
+      g.restore();
+    }
+
+    _path(g, doc, color, dash, width) {
+      g.save(); g.strokeStyle = color; g.lineWidth = width; g.setLineDash(dash); g.lineJoin = "round"; g.lineCap = "round";
+      g.beginPath();
+      const segs = doc.segments || [];
+      if (segs.length) {
+        let first = true;
+        for (const s of segs) {
+          if (s.kind === "line") {
+            const [ax, ay] = this.toScreen(s.start[0], s.start[1]), [bx, by] = this.toScreen(s.end[0], s.end[1]);
+            if (first) g.moveTo(ax, ay); else g.lineTo(ax, ay);
+            g.lineTo(bx, by);
+          } else if (s.kind === "arc") {
+            const [cx, cy] = this.toScreen(s.center[0], s.center[1]);
+            // world angles are counter-clockwise with y up; on screen (y down) they flip sign
+            g.arc(cx, cy, s.radius * this.scale, -s.start_angle, -(s.start_angle + s.sweep), s.sweep > 0);
+          }
+          first = false;
+        }
+      } else {
+        (doc.polyline || []).forEach((p, k) => { const [sx, sy] = this.toScreen(p[0], p[1]); k ? g.lineTo(sx, sy) : g.moveTo(sx, sy); });
+      }
+      g.stroke();
+      g.restore();
+    }
+
+    _turningPoints(g, doc) {
+      g.save(); g.fillStyle = COLORS.turning;
+      for (const p of doc.turning_points || []) {
+        const [sx, sy] = this.toScreen(p[0], p[1]);
+        g.beginPath(); g.moveTo(sx, sy - 5); g.lineTo(sx + 5, sy); g.lineTo(sx, sy + 5); g.lineTo(sx - 5, sy); g.closePath(); g.fill();
+      }
+      g.restore();
+    }
+
+    _trail(g) {
+      if (this.trail.length < 2) return;
+      g.save(); g.strokeStyle = COLORS.trail; g.lineWidth = 2.2; g.lineJoin = "round"; g.globalAlpha = 0.9;
+      g.beginPath();
+      this.trail.forEach((p, k) => { const [sx, sy] = this.toScreen(p[0], p[1]); k ? g.lineTo(sx, sy) : g.moveTo(sx, sy); });
+      g.stroke(); g.restore();
+    }
+
+    _goals(g) {
+      g.save();
+      g.font = "600 11px system-ui, sans-serif"; g.textBaseline = "bottom"; g.textAlign = "left";
+      this.paperGoals.forEach((p, i) => {
+        if (this.goal && Math.hypot(this.goal[0] - p[0], this.goal[1] - p[1]) < 1) return;
+        const [sx, sy] = this.toScreen(p[0], p[1]);
+        g.strokeStyle = COLORS.paperGoal; g.lineWidth = 1.5;
+        g.beginPath(); g.arc(sx, sy, 6, 0, 2 * Math.PI); g.stroke();
+        g.fillStyle = "#98a2b3"; g.fillText(`goal ${i + 1}`, sx + 8, sy - 4);
+      });
+      if (this.start) {
+        const [sx, sy] = this.toScreen(this.start[0], this.start[1]);
+        g.strokeStyle = COLORS.start; g.lineWidth = 1.5; g.strokeRect(sx - 4, sy - 4, 8, 8);
+      }
+      if (this.goal) {
+        const [sx, sy] = this.toScreen(this.goal[0], this.goal[1]);
+        const r = Math.max(this.tolerance * this.scale, 7);
+        g.strokeStyle = COLORS.goal; g.lineWidth = 2;
+        g.beginPath(); g.arc(sx, sy, r, 0, 2 * Math.PI); g.stroke();
+        g.beginPath(); g.moveTo(sx - r - 5, sy); g.lineTo(sx + r + 5, sy); g.moveTo(sx, sy - r - 5); g.lineTo(sx, sy + r + 5); g.stroke();
+        g.fillStyle = COLORS.goal; g.fillText(`goal (${Math.round(this.goal[0])}, ${Math.round(this.goal[1])})`, sx + r + 6, sy - 4);
+      }
+      g.restore();
+    }
+
+    _reference(g) {
+      const r = this.reference;
+      if (!r) return;
+      const [sx, sy] = this.toScreen(r.x, r.y);
+      g.save(); g.strokeStyle = COLORS.reference; g.lineWidth = 1.5; g.setLineDash([2, 2]);
+      g.beginPath(); g.arc(sx, sy, Math.max(this.robotRadius * this.scale, 6), 0, 2 * Math.PI); g.stroke();
+      g.restore();
+    }
+
+    _robot(g) {
+      const p = this.robot;
+      if (!p) return;
+      const [sx, sy] = this.toScreen(p.x, p.y);
+      const r = Math.max(this.robotRadius * this.scale, 8);
+      const c = Math.cos(p.theta), s = -Math.sin(p.theta); // screen y is down
+      g.save();
+      g.fillStyle = COLORS.robotFill; g.strokeStyle = COLORS.robotLine; g.lineWidth = 2;
+      g.shadowColor = "rgba(0,0,0,0.25)"; g.shadowBlur = 4;
+      g.beginPath(); g.arc(sx, sy, r, 0, 2 * Math.PI); g.fill();
+      g.shadowBlur = 0; g.stroke();
+      // heading: a line to the rim and an arrow head beyond it
+      g.beginPath(); g.moveTo(sx, sy); g.lineTo(sx + c * r, sy + s * r); g.stroke();
+      const tip = r + 10;
+      g.fillStyle = COLORS.robotLine;
+      g.beginPath();
+      g.moveTo(sx + c * tip, sy + s * tip);
+      g.lineTo(sx + c * (r + 1) - s * 5, sy + s * (r + 1) + c * 5);
+      g.lineTo(sx + c * (r + 1) + s * 5, sy + s * (r + 1) - c * 5);
+      g.closePath(); g.fill();
+      g.restore();
+    }
+  }
+
+  window.MapView = MapView;
+})();

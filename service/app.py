@@ -23,6 +23,7 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hal.base import HalError, RobotInterface
 from hal.keys import Keys
@@ -63,6 +64,8 @@ class ServiceContext:
 #: when an API token is set, like every GET (docs/security.md)
 OPEN_POSTS = frozenset({"/plan"})
 _READ_METHODS = ("GET", "HEAD", "OPTIONS")
+#: a refused body is not read to its end: the connection cannot carry another request
+_CLOSE = {"Connection": "close"}
 
 
 def _error(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
@@ -106,7 +109,7 @@ class _GuardMiddleware:
         if length is not None and length.strip().isdigit() and int(length) > limit:
             return await _error(413, "request_too_large",
                                 f"request body of {int(length)} bytes exceeds the limit of {limit} bytes "
-                                "(max_request_bytes)")(scope, receive, send)
+                                "(max_request_bytes)", _CLOSE)(scope, receive, send)
         if method in _READ_METHODS and length is None and "transfer-encoding" not in headers:
             return await self.app(scope, receive, send)
         # read the body (chunked or not), counting
@@ -120,7 +123,7 @@ class _GuardMiddleware:
             size += len(body)
             if size > limit:
                 return await _error(413, "request_too_large",
-                                    f"request body exceeds the limit of {limit} bytes (max_request_bytes)")(
+                                    f"request body exceeds the limit of {limit} bytes (max_request_bytes)", _CLOSE)(
                     scope, receive, send)
             chunks.append(body)
             if not message.get("more_body", False):
@@ -137,6 +140,10 @@ class _GuardMiddleware:
         return await self.app(scope, replay, send)
 
 
+_HTTP_CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
+               413: "request_too_large", 415: "unsupported_media_type"}
+
+
 def _json_safe(value: Any) -> Any:
     """Non-finite floats as strings (JSON has no NaN), recursively."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -146,6 +153,50 @@ def _json_safe(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_json_safe(v) for v in value]
     return value
+
+
+def _openapi(app: FastAPI, settings: Settings) -> dict:
+    """FastAPI's OpenAPI document, completed with what the middleware and the handlers add:
+    every 422 is :class:`service.schemas.UnprocessableBody` (the service's ``{"code", "message"}``
+    or FastAPI's list of validation errors), every operation with a body may answer 413, and with
+    an API token every operation that changes state declares the bearer scheme and its 401."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    from fastapi.openapi.utils import get_openapi
+    from pydantic.json_schema import models_json_schema
+
+    from service.schemas import ErrorBody, UnprocessableBody
+
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    comps = schema.setdefault("components", {}).setdefault("schemas", {})
+    _, defs = models_json_schema([(UnprocessableBody, "validation"), (ErrorBody, "validation")],
+                                 ref_template="#/components/schemas/{model}")
+    for name, d in defs.get("$defs", {}).items():
+        comps.setdefault(name, d)
+
+    def error(description: str, model: str = "ErrorBody") -> dict:
+        return {"description": description,
+                "content": {"application/json": {"schema": {"$ref": f"#/components/schemas/{model}"}}}}
+
+    if settings.api_token:
+        schema["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer",
+                                                              "description": "the service's --api-token"}}
+    for path, item in schema.get("paths", {}).items():
+        for method, op in item.items():
+            if not isinstance(op, dict) or "responses" not in op:
+                continue
+            responses = op["responses"]
+            if "422" in responses or op.get("parameters") or op.get("requestBody"):
+                old = responses.get("422", {}).get("description")
+                responses["422"] = error(old if old and old != "Validation Error" else
+                                         "unusable input (the message or loc names the field)", "UnprocessableBody")
+            if op.get("requestBody"):
+                responses.setdefault("413", error(f"request_too_large: body over {settings.max_request_bytes} bytes"))
+            if settings.api_token and method.upper() not in _READ_METHODS and path not in OPEN_POSTS:
+                op["security"] = [{"bearer": []}]
+                responses.setdefault("401", error("unauthorized: missing or wrong 'Authorization: Bearer TOKEN'"))
+    app.openapi_schema = schema
+    return schema
 
 
 def _open_zenoh(settings: Settings):
@@ -243,6 +294,22 @@ def create_app(settings: Settings | None = None, *, backend: RobotInterface | No
         # FastAPI's own shape, made JSON-safe: the offending input may be NaN or Infinity
         return JSONResponse(status_code=422, content={"detail": _json_safe(jsonable_encoder(exc.errors()))})
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        # FastAPI's and Starlette's own errors (unparsable body, unknown route, wrong method) in the
+        # service's shape: {"detail": {"code", "message"}}, same status
+        detail = exc.detail
+        if not (isinstance(detail, dict) and "code" in detail):
+            code = _HTTP_CODES.get(exc.status_code, f"http_{exc.status_code}")
+            message = str(detail)
+            cause = exc.__cause__
+            if exc.status_code == 400 and cause is not None:  # the body could not be parsed
+                code = "invalid_body"
+                why = "nested too deeply" if isinstance(cause, RecursionError) else str(cause).split("\n")[0][:200]
+                message = f"the request body could not be parsed as JSON: {type(cause).__name__}: {why}"
+            detail = {"code": code, "message": message}
+        return JSONResponse(status_code=exc.status_code, content={"detail": detail}, headers=exc.headers)
+
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):  # pragma: no cover - a bug, but no stack trace out
         log.exception("unhandled error on %s %s", request.method, request.url.path)
@@ -250,6 +317,7 @@ def create_app(settings: Settings | None = None, *, backend: RobotInterface | No
             "code": "internal_error", "message": f"{type(exc).__name__} (see the service log)"}})
 
     app.add_middleware(_GuardMiddleware, settings=settings)
+    app.openapi = lambda: _openapi(app, settings)  # type: ignore[method-assign]
 
     from service.routers import health, maps, missions, plan, robot
 

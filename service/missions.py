@@ -40,7 +40,7 @@ from service.bus import Bus
 from service.control import ControlLoop, MissionRun, Outcome, RunConfig
 from service.errors import ApiError, not_found, robot_offline
 from service.maps import MapRegistry
-from service.schemas import MissionRequest, check_planner
+from service.schemas import MissionRequest, check_planner, check_point
 from service.settings import Settings
 from service.store import ACTIVE_STATES, Store, StoreWriter
 
@@ -242,6 +242,7 @@ class MissionManager:
         margin = float(req.margin_mm if req.margin_mm is not None else s.default_margin_mm)
         controller = req.controller or s.controller
         goal = (float(req.goal.x), float(req.goal.y))
+        check_point("goal", *goal, s.max_abs_coordinate_mm)
         # an inline map is stored only once the mission is accepted (a refused request leaves nothing)
         map_id, world = self.maps.resolve(req.map, req.map_id, persist=False)
         state = self._fresh_state()

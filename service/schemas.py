@@ -26,6 +26,7 @@ __all__ = [
     "PlanRequest",
     "Pose",
     "RobotPoseRequest",
+    "check_point",
     "goal_tuple",
     "map_from_doc",
 ]
@@ -38,6 +39,10 @@ _EXAMPLE_MAP = {
         {"id": "wall", "kind": "polygon", "points": [[0, 3000], [1000, 3000], [1000, 3050], [0, 3050]]},
     ],
 }
+
+
+#: largest |heading| accepted (rad): every heading is within +-pi; far more is a mistake
+MAX_ABS_THETA_RAD = 1000.0
 
 
 class _Model(BaseModel):
@@ -60,9 +65,10 @@ class Pose(_Model):
     """A point with an optional heading: ``{"x": mm, "y": mm, "theta": rad?}``; ``[x, y]`` and
     ``[x, y, theta]`` are accepted too."""
 
-    x: float = Field(..., description="mm")
-    y: float = Field(..., description="mm")
-    theta: float | None = Field(None, description="rad, counter-clockwise from +x")
+    x: float = Field(..., description="mm (within +-max_abs_coordinate_mm, 1e7 by default)")
+    y: float = Field(..., description="mm (within +-max_abs_coordinate_mm, 1e7 by default)")
+    theta: float | None = Field(None, ge=-MAX_ABS_THETA_RAD, le=MAX_ABS_THETA_RAD,
+                                description="rad, counter-clockwise from +x")
 
     @model_validator(mode="before")
     @classmethod
@@ -118,9 +124,9 @@ class MissionRequest(_MapRef):
 class RobotPoseRequest(_Model):
     """``POST /robot/pose``: set the odometry pose (sim: teleports the simulated robot)."""
 
-    x: float
-    y: float
-    theta: float = 0.0
+    x: float = Field(..., description="mm (within +-max_abs_coordinate_mm)")
+    y: float = Field(..., description="mm (within +-max_abs_coordinate_mm)")
+    theta: float = Field(0.0, ge=-MAX_ABS_THETA_RAD, le=MAX_ABS_THETA_RAD, description="rad")
 
 
 # -- conversions to nav ------------------------------------------------------------------------
@@ -134,6 +140,15 @@ def map_from_doc(doc: Any, limits) -> "Any":
         raise ApiError(422, "invalid_map", str(exc)) from None
     except (TypeError, ValueError, OverflowError) as exc:  # defensive: shapely on odd input
         raise ApiError(422, "invalid_map", f"map: {exc}") from None
+
+
+def check_point(label: str, x: float, y: float, limit_mm: float) -> None:
+    """``ApiError(422, "invalid_<label>")`` when a point lies beyond the coordinate limit (the
+    map documents' ``max_abs_coordinate_mm``): no plan, path or pose far out of any map."""
+    for axis, v in (("x", x), ("y", y)):
+        if not math.isfinite(v) or abs(v) > limit_mm:
+            raise ApiError(422, f"invalid_{label}",
+                           f"{label}.{axis}: {v:g} is beyond the limit of +-{limit_mm:g} mm (max_abs_coordinate_mm)")
 
 
 def goal_tuple(p: Pose) -> tuple[float, float]:
@@ -153,3 +168,190 @@ def finite_or_none(x: Any) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+# -- response documents (OpenAPI documentation only: handlers return plain dicts) ----------------------
+# Routers declare them with ``response_model=None, responses={200: {"model": ...}}``: the schema is
+# published (and checked against the live service by tests/test_reliability_schema.py), the
+# response itself is not re-validated at run time. Extra fields are allowed everywhere.
+class _Doc(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+MissionState = Literal["queued", "planning", "running", "paused", "succeeded", "failed", "canceled"]
+
+
+class ValidationIssue(_Doc):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class UnprocessableBody(_Doc):
+    """422: the service's own ``{"code", "message"}`` (``invalid_map``, ``goal_in_obstacle``,
+    ...) or FastAPI's list of validation errors (each naming the field in ``loc``)."""
+
+    detail: ErrorDetail | list[ValidationIssue]
+
+
+class PoseDoc(_Doc):
+    x: float
+    y: float
+    theta: float | None = None
+
+
+class MissionPathSummary(_Doc):
+    status: str
+    planner: str | None = None
+    length_mm: float | None = None
+    min_clearance_mm: float | None = None
+
+
+class MissionProgress(_Doc):
+    distance_remaining_mm: float | None = None
+    distance_done_mm: float | None = None
+    elapsed_s: float | None = None
+    pose: PoseDoc | None = None
+
+
+class MissionResult(_Doc):
+    reached: bool
+    final_error_mm: float | None = None
+    max_lateral_error_mm: float | None = None
+    rms_lateral_error_mm: float | None = None
+    min_clearance_mm: float | None = None
+    time_s: float | None = None
+
+
+class MissionError(_Doc):
+    code: str
+    message: str | None = None
+
+
+class MissionDocument(_Doc):
+    """The Mission document (CONTRACT.md)."""
+
+    id: str
+    state: MissionState
+    planner: str
+    goal: PoseDoc
+    map_id: str | None = None
+    speed_mm_s: float
+    tolerance_mm: float
+    margin_mm: float
+    controller: str
+    created_at: float
+    started_at: float | None
+    ended_at: float | None
+    start: PoseDoc | None = None
+    path: MissionPathSummary | None
+    progress: MissionProgress
+    result: MissionResult | None
+    error: MissionError | None
+
+
+class PathDocument(_Doc):
+    """The Path document (CONTRACT.md)."""
+
+    planner: str
+    status: Literal["ok", "unsafe", "no_path"]
+    reason: str | None
+    start: list[float]
+    goal: list[float]
+    length_mm: float | None
+    min_clearance_mm: float | None
+    plan_time_ms: float | None = None
+    turning_points: list[list[float]]
+    danger_circles: list[dict[str, Any]]
+    free_segments: list[dict[str, Any]]
+    segments: list[dict[str, Any]]
+    polyline: list[list[float]]
+
+
+class MissionTrace(_Doc):
+    """Equal-length lists sampled at ``hz`` (s, mm, rad, mm/s)."""
+
+    mission_id: str
+    hz: float
+    t: list[float]
+    x: list[float]
+    y: list[float]
+    theta: list[float]
+
+
+class StoredMap(_Doc):
+    """A stored Map document with its id (usable as is in ``POST /maps``)."""
+
+    id: str
+    name: str
+    created_at: float
+    obstacles: list[dict[str, Any]]
+    obstacle_count: int
+
+
+class MapSummary(_Doc):
+    id: str
+    name: str
+    created_at: float
+    obstacle_count: int
+    has_bounds: bool
+
+
+class Odometry(_Doc):
+    stamp: float
+    seq: int
+    x: float
+    y: float
+    theta: float
+    v: float
+    w: float
+    vl: float
+    vr: float
+    age_s: float
+
+
+class WheelCommandDoc(_Doc):
+    vl: float
+    vr: float
+    stamp: float
+
+
+class RobotStatus(_Doc):
+    hal: str
+    connected: bool
+    backend_connected: bool
+    odometry: Odometry | None
+    last_command: WheelCommandDoc | None
+    backend: dict[str, Any]
+    hal_error: str | None
+    active_mission: str | None
+    control: dict[str, Any]
+
+
+class StopResult(_Doc):
+    stopped: bool
+    mission: MissionDocument | None
+
+
+class HealthDoc(_Doc):
+    status: Literal["ok"]
+    robot_connected: bool
+    odometry_age_s: float | None
+    hal: str
+    active_mission: str | None
+
+
+class ControlStatsDoc(_Doc):
+    nominal_period_ms: float
+    hz: float
+    ticks: int
+    overruns: int
+    ticks_total: int
+    overruns_total: int
+    missed_deadlines_total: int
+    mission_active: bool
+
+
+def doc(model: type[BaseModel], description: str = "OK") -> dict:
+    """``responses`` entry of a documented (not re-validated) success response."""
+    return {"model": model, "description": description}

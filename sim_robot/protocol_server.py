@@ -10,7 +10,8 @@ Behaviour of the real agent it reproduces:
   wheels are stopped until the newcomer sends ``D``), so a controller that lost its link
   without the agent noticing can always reconnect;
 - the deadman rule: no valid command for ``deadman_s`` (250 ms) -> wheels stopped; connection
-  closed -> wheels stopped;
+  closed -> wheels stopped; the stop is immediate (``Simulator.halt``, no deceleration ramp),
+  the same stop as the simulator's own deadman on the Zenoh side;
 - speeds clamped to +-``MAX_SPEED_UNITS``, 32-bit wrapping encoder counters, ``z,<reason>``
   errors, lines longer than ``MAX_LINE`` refused with ``z,line_too_long``.
 
@@ -165,8 +166,12 @@ class ProtocolServer:
             self._stop_wheels()
 
     def _stop_wheels(self) -> None:
+        """The deadman's stop: at once where the simulator can (``halt``), else a zero command."""
         try:
             self.simulator.set_command(0.0, 0.0, self._clock())
+            halt = getattr(self.simulator, "halt", None)
+            if halt is not None:
+                halt()
         except Exception:  # noqa: BLE001 - the simulator going away must not kill the server
             log.exception("protocol server: could not stop the wheels")
 

@@ -272,6 +272,14 @@ class Simulator:
         """Command zero speed on both wheels (accel-limited like any command)."""
         self.set_command(0.0, 0.0, now)
 
+    def halt(self) -> None:
+        """Safety stop: both wheels to zero at once, without the deceleration ramp; the stop the
+        deadman makes. The agent protocol's deadman and disconnect rules use it too, so the
+        robot stops the same way whichever interface lost its controller."""
+        with self._lock:
+            self._target = [0.0, 0.0]
+            self._motor = [0.0, 0.0]
+
     def command(self) -> tuple[float, float]:
         """The wheel speeds currently commanded (mm/s, after quantisation; 0 after deadman)."""
         with self._lock:

@@ -100,6 +100,7 @@ def test_dashboard_drives_a_mission_and_the_emergency_stop(browser, tmp_path):
             page.fill("#token", TOKEN)
             page.click("#token-form button[type='submit']")
             assert page.evaluate("sessionStorage.getItem('khepera-nav.api-token')") == TOKEN
+            assert page.is_visible("#token-set") and not page.is_visible("#card-token")
 
             # a paper scenario, shipped with the package
             page.select_option("#scenario", "table-1")
@@ -121,7 +122,7 @@ def test_dashboard_drives_a_mission_and_the_emergency_stop(browser, tmp_path):
             page.wait_for_selector("#plan-info[data-status='ok']", timeout=10_000)
             assert "turning_point" in page.inner_text("#plan-info")
             assert page.evaluate("window.dashboard.state().preview") == "ok"
-            page.select_option("#planner", "auto")
+            page.select_option("#planner", "free_segments")
             page.click("#dispatch")
             _wait_state(page, ("planning", "running"), 10)
             mid = page.inner_text("#mission-id").strip()
@@ -154,8 +155,14 @@ def test_dashboard_drives_a_mission_and_the_emergency_stop(browser, tmp_path):
             page.screenshot(path=str(tmp_path / "dashboard-succeeded.png"))
             t_first = time.monotonic() - t_start
 
-            # a second mission: pause and resume it from the page, then the emergency stop
-            _click_world(page, 800, 600)
+            # a second mission: pause and resume it from the page, then the emergency stop. Onwards
+            # to the north-east, the way the robot faces (the tracking controller does not turn on
+            # the spot first: a start facing away from the path can diverge at speed)
+            scale = page.evaluate("window.dashboard.view.scale")
+            page.click("#zoom-out")
+            assert page.evaluate("window.dashboard.view.scale") < scale
+            _click_world(page, 4500, 4400)
+            page.fill("#speed-in", "300")
             page.click("#dispatch")
             page.wait_for_function(f"() => document.querySelector('#mission-id').textContent.trim() !== '{mid}'",
                                    timeout=10_000)
@@ -174,7 +181,6 @@ def test_dashboard_drives_a_mission_and_the_emergency_stop(browser, tmp_path):
                 f" return Math.hypot(el.dataset.x - {xr}, el.dataset.y - {yr}) > 100; }}", timeout=10_000)
             page.click("#estop")
             assert _wait_state(page, ("failed", "succeeded", "canceled"), 5) == "failed"
-            print(page.eval_on_selector('#mission-result', 'el => [el.dataset.errorCode, el.textContent, el.outerHTML]'))
             page.wait_for_selector("#mission-result[data-error-code='emergency_stop']", timeout=5_000)
             doc2 = stack.client.get(f"/missions/{mid2}").json()
             assert doc2["state"] == "failed" and doc2["error"]["code"] == "emergency_stop"

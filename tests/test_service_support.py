@@ -154,7 +154,8 @@ FAR_GOAL = {"x": 4200, "y": 4000}  # ~5.6 m straight ahead of the start pose
 
 def figure(name: str, value: float, unit: str = "ms", note: str = "") -> None:
     """Print one measured figure (collected by ``bench/reliability_figures.py`` from ``pytest -s``)."""
-    print(f"\nFIGURE {name} = {value:.1f} {unit}{(' (' + note + ')') if note else ''}", flush=True)
+    shown = f"{value:.1f}" if unit in ("ms", "mm", "s") else f"{value:g}"
+    print(f"\nFIGURE {name} = {shown} {unit}{(' (' + note + ')') if note else ''}", flush=True)
 
 
 def start_cruising(stack: Stack, speed: float = 400.0, goal=FAR_GOAL, world=OPEN_MAP, timeout: float = 5.0) -> str:

@@ -7,11 +7,13 @@ import time
 from fastapi import APIRouter, Depends
 
 from service.deps import get_ctx
+from service.schemas import HealthDoc, doc
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/health", summary="Liveness and robot connection")
+@router.get("/health", summary="Liveness and robot connection", response_model=None,
+            responses={200: doc(HealthDoc)})
 async def health(ctx=Depends(get_ctx)) -> dict:
     state = ctx.hal.read()
     age = state.age_s() if state is not None else None

@@ -5,26 +5,28 @@ from __future__ import annotations
 from fastapi import APIRouter, Body, Depends, Query, Response
 
 from service.deps import get_ctx
-from service.schemas import ErrorBody, MapDocument
+from service.schemas import ErrorBody, MapDocument, MapSummary, StoredMap, doc
 
 router = APIRouter(tags=["maps"])
 
 _ERRORS = {422: {"model": ErrorBody, "description": "invalid_map (the message names the obstacle)"}}
 
 
-@router.post("/maps", status_code=201, summary="Store a Map document", responses=_ERRORS)
+@router.post("/maps", status_code=201, summary="Store a Map document", response_model=None,
+             responses={201: doc(StoredMap, "stored (the same map posted twice gets the same id)"), **_ERRORS})
 def create_map(response: Response, doc: MapDocument = Body(...), ctx=Depends(get_ctx)) -> dict:
     stored, _ = ctx.maps.add(doc.root)
     response.headers["Location"] = f"/maps/{stored['id']}"
     return stored
 
 
-@router.get("/maps", summary="Stored maps, newest first")
+@router.get("/maps", summary="Stored maps, newest first", response_model=None,
+            responses={200: doc(list[MapSummary])})
 async def list_maps(limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0), ctx=Depends(get_ctx)) -> list[dict]:
     return ctx.maps.list(limit, offset)
 
 
-@router.get("/maps/{map_id}", summary="One stored map (a Map document with its id)",
-            responses={404: {"model": ErrorBody}})
+@router.get("/maps/{map_id}", summary="One stored map (a Map document with its id)", response_model=None,
+            responses={200: doc(StoredMap), 404: {"model": ErrorBody}})
 async def get_map(map_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.maps.get(map_id)

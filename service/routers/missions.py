@@ -7,7 +7,7 @@ from typing import Literal
 from fastapi import APIRouter, Depends, Query, Response
 
 from service.deps import get_ctx
-from service.schemas import ErrorBody, MissionRequest
+from service.schemas import ErrorBody, MissionDocument, MissionRequest, MissionTrace, PathDocument, doc
 
 router = APIRouter(tags=["missions"])
 
@@ -20,7 +20,9 @@ _409 = {409: {"model": ErrorBody, "description": "the mission is not in a state 
     "/missions",
     status_code=201,
     summary="Start a mission: plan from the robot's pose to the goal and drive there",
+    response_model=None,
     responses={
+        201: doc(MissionDocument, "accepted (state queued); the Location header names it"),
         409: {"model": ErrorBody, "description": "mission_active (unless preempt)"},
         422: {"model": ErrorBody, "description": "invalid_map, goal_in_obstacle, start_in_collision, unknown_planner"},
         503: {"model": ErrorBody, "description": "robot_offline"},
@@ -33,7 +35,8 @@ def create_mission(req: MissionRequest, response: Response, ctx=Depends(get_ctx)
     return doc
 
 
-@router.get("/missions", summary="Missions, newest first")
+@router.get("/missions", summary="Missions, newest first", response_model=None,
+            responses={200: doc(list[MissionDocument])})
 async def list_missions(
     state: State | None = Query(None), limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
     ctx=Depends(get_ctx),
@@ -41,12 +44,14 @@ async def list_missions(
     return ctx.missions.list(state, limit, offset)
 
 
-@router.get("/missions/{mission_id}", summary="The Mission document", responses=_404)
+@router.get("/missions/{mission_id}", summary="The Mission document", response_model=None,
+            responses={200: doc(MissionDocument), **_404})
 async def get_mission(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.missions.get(mission_id)
 
 
-@router.get("/missions/{mission_id}/path", summary="The mission's Path document", responses=_404)
+@router.get("/missions/{mission_id}/path", summary="The mission's Path document", response_model=None,
+            responses={200: doc(PathDocument), **_404})
 async def get_path(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.missions.path(mission_id)
 
@@ -56,23 +61,26 @@ async def get_path(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     summary="The driven trajectory with reference and errors (10 Hz lists)",
     description="Lists of equal length: t (s), x, y, theta (robot), xr, yr, thetar (reference), "
     "xe, ye, thetae (errors of equation 4), vl, vr (commanded wheel speeds, mm/s), s1, s2 (surfaces).",
-    responses=_404,
+    response_model=None,
+    responses={200: doc(MissionTrace), **_404},
 )
 def get_trace(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.missions.trace(mission_id)
 
 
-@router.post("/missions/{mission_id}/cancel", summary="Cancel (wheels stop at once)", responses={**_404, **_409})
+@router.post("/missions/{mission_id}/cancel", summary="Cancel (wheels stop at once)", response_model=None,
+             responses={200: doc(MissionDocument), **_404, **_409})
 def cancel(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.missions.cancel(mission_id)
 
 
 @router.post("/missions/{mission_id}/pause", summary="Pause (wheels stop, mission time freezes)",
-             responses={**_404, **_409})
+             response_model=None, responses={200: doc(MissionDocument), **_404, **_409})
 def pause(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.missions.pause(mission_id)
 
 
-@router.post("/missions/{mission_id}/resume", summary="Resume a paused mission", responses={**_404, **_409})
+@router.post("/missions/{mission_id}/resume", summary="Resume a paused mission", response_model=None,
+             responses={200: doc(MissionDocument), **_404, **_409})
 def resume(mission_id: str, ctx=Depends(get_ctx)) -> dict:
     return ctx.missions.resume(mission_id)

@@ -9,7 +9,7 @@ from nav.planning import check_endpoints, plan
 from nav.robot import KHEPERA_IV
 from service.deps import get_ctx
 from service.errors import ApiError, robot_offline
-from service.schemas import ErrorBody, PlanRequest, check_planner
+from service.schemas import ErrorBody, PathDocument, PlanRequest, check_planner, check_point, doc
 
 router = APIRouter(tags=["plan"])
 
@@ -17,7 +17,8 @@ router = APIRouter(tags=["plan"])
 @router.post(
     "/plan",
     summary="Plan a path (from the robot's pose when start is left out)",
-    responses={422: {"model": ErrorBody, "description": "invalid_map, goal_in_obstacle, start_in_collision, "
+    response_model=None,
+    responses={200: doc(PathDocument), 422: {"model": ErrorBody, "description": "invalid_map, goal_in_obstacle, start_in_collision, "
                      "unknown_planner, ..."}, 503: {"model": ErrorBody, "description": "robot_offline"}},
 )
 def plan_path(req: PlanRequest, ctx=Depends(get_ctx)) -> dict:
@@ -31,6 +32,9 @@ def plan_path(req: PlanRequest, ctx=Depends(get_ctx)) -> dict:
             raise robot_offline("no current odometry: give 'start' or bring the robot online")
         start = (state.x, state.y)
     goal = (req.goal.x, req.goal.y)
+    limit = ctx.settings.max_abs_coordinate_mm
+    check_point("start", *start, limit)
+    check_point("goal", *goal, limit)
     try:
         check_endpoints(world, KHEPERA_IV, start, goal)
     except PlanningError as exc:

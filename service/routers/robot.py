@@ -7,7 +7,16 @@ from fastapi import APIRouter, Depends, Query
 from hal.base import HalError
 from service.deps import get_ctx
 from service.errors import ApiError
-from service.schemas import ErrorBody, RobotPoseRequest
+from service.schemas import (
+    ControlStatsDoc,
+    ErrorBody,
+    PoseDoc,
+    RobotPoseRequest,
+    RobotStatus,
+    StopResult,
+    check_point,
+    doc,
+)
 
 router = APIRouter(tags=["robot"])
 
@@ -19,7 +28,8 @@ def _odometry(ctx) -> dict | None:
     return {**state.to_odom(), "age_s": round(state.age_s(), 4)}
 
 
-@router.get("/robot", summary="Connection state, last odometry, last wheel command, HAL backend")
+@router.get("/robot", summary="Connection state, last odometry, last wheel command, HAL backend",
+            response_model=None, responses={200: doc(RobotStatus)})
 async def robot(ctx=Depends(get_ctx)) -> dict:
     odom = _odometry(ctx)
     info = ctx.hal.info()
@@ -38,7 +48,8 @@ async def robot(ctx=Depends(get_ctx)) -> dict:
     }
 
 
-@router.post("/robot/stop", summary="Emergency stop: wheels to zero at once; the active mission fails")
+@router.post("/robot/stop", summary="Emergency stop: wheels to zero at once; the active mission fails",
+             response_model=None, responses={200: doc(StopResult)})
 def stop(ctx=Depends(get_ctx)) -> dict:
     doc = ctx.missions.emergency_stop()
     return {"stopped": True, "mission": doc}
@@ -47,9 +58,12 @@ def stop(ctx=Depends(get_ctx)) -> dict:
 @router.post(
     "/robot/pose",
     summary="Set the odometry pose (sim: teleports the simulated robot; khepera4: resets dead reckoning)",
-    responses={409: {"model": ErrorBody, "description": "a mission is active"}},
+    response_model=None,
+    responses={200: doc(PoseDoc, "the pose now"), 409: {"model": ErrorBody, "description": "a mission is active"},
+               503: {"model": ErrorBody, "description": "robot_offline"}},
 )
 def set_pose(req: RobotPoseRequest, ctx=Depends(get_ctx)) -> dict:
+    check_point("pose", req.x, req.y, ctx.settings.max_abs_coordinate_mm)
     if ctx.missions.active_id is not None:
         raise ApiError(409, "mission_active", f"mission {ctx.missions.active_id} is active")
     hal = ctx.hal
@@ -66,7 +80,8 @@ def set_pose(req: RobotPoseRequest, ctx=Depends(get_ctx)) -> dict:
     return {"x": x, "y": y, "theta": th}
 
 
-@router.get("/control/stats", summary="Control loop period, work time and overruns")
+@router.get("/control/stats", summary="Control loop period, work time and overruns", response_model=None,
+            responses={200: doc(ControlStatsDoc)})
 async def control_stats(window_s: float | None = Query(None, gt=0, le=3600), ctx=Depends(get_ctx)) -> dict:
     return {**ctx.loop.stats.summary(window_s), "mission_active": ctx.loop.run is not None,
             "scheduling": ctx.loop.scheduling}

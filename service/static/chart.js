@@ -115,7 +115,7 @@
       }
       if (!pts.length) {
         g.fillStyle = "#98a2b3"; g.textAlign = "center"; g.font = "12px system-ui, sans-serif";
-        g.fillText("tracking errors appear while a mission runs", left + (W - left - right) / 2, top + ph + gap / 2);
+        g.fillText("tracking errors appear while a mission runs", left + (W - left - right) / 2, top + ph / 2 - 12);
       }
     }
   }

@@ -22,7 +22,12 @@
   };
 
   // -- small helpers ----------------------------------------------------------------------------
-  const fmt = (v, d = 0) => (v === null || v === undefined || !Number.isFinite(Number(v)) ? "–" : Number(v).toFixed(d));
+  const fmt = (v, d = 0) => {
+    if (v === null || v === undefined || !Number.isFinite(Number(v))) return "–";
+    const n = Number(v);
+    return (Math.abs(n) < 0.5 * Math.pow(10, -d) ? 0 : n).toFixed(d); // no "-0.0"
+  };
+  const plural = (n, one, many) => `${n} ${n === 1 ? one : many}`;
   const mm = (v, d = 0) => (fmt(v, d) === "–" ? "–" : `${fmt(v, d)} mm`);
 
   function say(text, kind = "info") {
@@ -56,7 +61,7 @@
       let code = "http_" + r.status, msg = `${method} ${path}: HTTP ${r.status}`;
       if (d && typeof d === "object" && !Array.isArray(d)) { code = d.code || code; msg = d.message || msg; }
       else if (Array.isArray(d) && d.length) { code = "invalid_request"; msg = d.map((e) => `${(e.loc || []).join(".")}: ${e.msg}`).join("; "); }
-      if (r.status === 401) showToken(true, "The service refused the request: enter its API token.");
+      if (r.status === 401) showToken(true, "The service refused the request: enter its API token.", true);
       throw new ApiError(r.status, code, msg);
     }
     return doc;
@@ -70,10 +75,13 @@
   }
 
   // -- API token ---------------------------------------------------------------------------------
-  function showToken(show, note) {
-    $("card-token").hidden = !show;
-    $("token-state").textContent = note || (st.token ? "A token is set for this tab." : "No token set yet.");
-    if (show && !st.token) $("token").focus();
+  /* ask: show the token field (a refused request asks again even when a token is set) */
+  function showToken(show, note, ask) {
+    const asking = ask || !st.token;
+    $("card-token").hidden = !(show && asking);
+    $("token-set").hidden = !(show && !asking);
+    $("token-state").textContent = note || "";
+    if (show && asking) $("token").focus();
   }
 
   $("token-form").addEventListener("submit", (e) => {
@@ -81,8 +89,10 @@
     st.token = $("token").value.trim();
     if (st.token) sessionStorage.setItem(TOKEN_KEY, st.token); else sessionStorage.removeItem(TOKEN_KEY);
     $("token").value = "";
-    showToken(true, st.token ? "Token saved for this tab." : "Token cleared.");
+    showToken(true, st.token ? "" : "No token: requests that move the robot will be refused.");
+    if (st.token) say("API token saved for this tab.");
   });
+  $("token-set").addEventListener("click", () => showToken(true, "", true));
 
   // -- maps --------------------------------------------------------------------------------------
   function setMap(doc, name, goals) {
@@ -153,10 +163,10 @@
     const parts = [`<b>${doc.planner}</b>`, doc.status];
     if (doc.length_mm !== null && doc.length_mm !== undefined) parts.push(`${fmt(doc.length_mm)} mm long`);
     if (doc.min_clearance_mm !== null && doc.min_clearance_mm !== undefined) parts.push(`clearance ${fmt(doc.min_clearance_mm, 1)} mm`);
-    parts.push(`${(doc.turning_points || []).length} turning points`);
+    parts.push(plural((doc.turning_points || []).length, "turning point", "turning points"));
     if ((doc.free_segments || []).length) {
       const bad = doc.free_segments.filter((s) => !s.safe).length;
-      parts.push(`${doc.free_segments.length} free segments (${bad} dangerous)`);
+      parts.push(`${plural(doc.free_segments.length, "free segment", "free segments")} (${bad} dangerous)`);
     }
     if (doc.plan_time_ms !== undefined) parts.push(`${fmt(doc.plan_time_ms, 1)} ms`);
     let html = parts.join(" · ");
@@ -204,10 +214,19 @@
     say("Emergency stop: wheels set to zero.", "info");
   }));
 
+  /* the path the mission drives replaces the preview, on the map and in the plan line */
+  function showMissionPath(doc) {
+    st.missionPath = doc; view.path = doc;
+    st.preview = null; view.preview = null;
+    $("plan-info").innerHTML = `Mission path: ${describePlan(doc)}`;
+    $("plan-info").dataset.status = doc.status;
+    view.redraw();
+  }
+
   async function fetchMissionPath(id) {
     try {
       const doc = await api("GET", `/missions/${id}/path`);
-      if (st.mission && st.mission.id === id) { st.missionPath = doc; view.path = doc; view.redraw(); }
+      if (st.mission && st.mission.id === id) showMissionPath(doc);
     } catch (_) { /* not planned yet */ }
   }
 
@@ -250,6 +269,7 @@
       res.textContent = `${r.reached ? "Reached" : "Not reached"} in ${fmt(r.time_s, 1)} s · final error ${fmt(r.final_error_mm, 1)} mm · ` +
         `max |yₑ| ${fmt(r.max_lateral_error_mm, 1)} mm · driven clearance ${fmt(r.min_clearance_mm, 0)} mm`;
     } else { res.dataset.errorCode = ""; res.textContent = ""; }
+    if (!ACTIVE.includes(state)) view.reference = null;
     $("pause").disabled = state !== "running";
     $("resume").disabled = state !== "paused";
     $("cancel").disabled = !ACTIVE.includes(state);
@@ -302,7 +322,7 @@
     try { m = JSON.parse(ev.data); } catch (_) { return; }
     if (m.type === "hello") {
       if (m.mission) showMission(m.mission);
-      if (m.path && m.mission && ACTIVE.includes(m.mission.state)) { st.missionPath = m.path; view.path = m.path; }
+      if (m.path && m.mission && ACTIVE.includes(m.mission.state)) showMissionPath(m.path);
       return;
     }
     if (m.type !== "frame") return;
@@ -310,7 +330,7 @@
     document.body.dataset.frames = String(st.frames);
     showPose(m.pose);
     showLinks(m);
-    if (m.path) { st.missionPath = m.path; view.path = m.path; st.preview = null; view.preview = null; }
+    if (m.path) showMissionPath(m.path);
     if (m.mission) showMission(m.mission);
     if (m.telemetry) showTelemetry(m.telemetry);
   }

@@ -86,10 +86,13 @@
 
     fitBox(xmin, ymin, xmax, ymax, pad = 0.08) {
       const dx = Math.max(xmax - xmin, 500), dy = Math.max(ymax - ymin, 500);
-      this.cx = (xmin + xmax) / 2; this.cy = (ymin + ymax) / 2;
-      const left = 40, bottom = 26; // room for the axis labels
-      this.scale = Math.min((this.w - left) / (dx * (1 + 2 * pad)), (this.h - bottom) / (dy * (1 + 2 * pad)));
-      this.cx -= (left / 2) / this.scale; this.cy -= (bottom / 2) / this.scale;
+      // room for the axis labels (left, bottom), the pose box (top) and the zoom buttons (right)
+      const left = 44, bottom = 20 + 56, top = 64, right = 56; // bottom: the axis and the legend
+      const aw = Math.max(this.w - left - right, 50), ah = Math.max(this.h - top - bottom, 50);
+      this.scale = Math.min(aw / (dx * (1 + 2 * pad)), ah / (dy * (1 + 2 * pad)));
+      // the box's centre on the centre of the free area
+      this.cx = (xmin + xmax) / 2 - (left + aw / 2 - this.w / 2) / this.scale;
+      this.cy = (ymin + ymax) / 2 + (top + ah / 2 - this.h / 2) / this.scale;
       this.redraw();
     }
 

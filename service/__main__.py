@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import gc
 import socket
+import signal
 import sys
 import threading
 
@@ -51,6 +52,20 @@ def _zenoh_port_free(endpoint: str) -> str | None:
     return None
 
 
+def _graceful_server_class():
+    """uvicorn's Server, except that SIGINT/SIGTERM end ``run()`` normally (exit 0) instead of
+    being raised again after the graceful shutdown (which would end the process with 143)."""
+    import uvicorn
+
+    class GracefulServer(uvicorn.Server):
+        def handle_exit(self, sig, frame) -> None:  # noqa: ARG002
+            if self.should_exit and sig == signal.SIGINT:
+                self.force_exit = True
+            self.should_exit = True
+
+    return GracefulServer
+
+
 def main(argv: list[str] | None = None) -> int:
     from service.settings import parse_settings
 
@@ -85,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     app = create_app(settings)
     config = uvicorn.Config(app, log_level=settings.log_level, access_log=False, lifespan="on",
                             timeout_graceful_shutdown=5)
-    server = uvicorn.Server(config)
+    server = _graceful_server_class()(config)
 
     def announce() -> None:
         while not server.started:

@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
             u = stack.url
             print(f"""
 Khepera IV stack running (Ctrl-C stops both):
+  dashboard       {u}/
   REST API        {u}          (OpenAPI: {u}/docs)
   sim_robot       zenoh {stack.sim_endpoint}
   service         zenoh {stack.service_endpoint}

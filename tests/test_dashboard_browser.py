@@ -5,7 +5,8 @@ From the page only: enter the token, load the paper's Table 1, click the goal on
 preview the plan, dispatch, watch the robot marker move and the mission succeed; then a second
 mission, paused and resumed from the page, stopped by the emergency stop button (``failed``,
 ``emergency_stop``). No console errors. Screenshots of the page mid-mission go to the test's
-``tmp_path`` and to ``docs/images/dashboard.png`` (the README's picture).
+``tmp_path`` and, with ``KHEPERA_UPDATE_DOCS=1`` in the environment, to
+``docs/images/dashboard.png`` (the README's picture), so a plain test run changes no tracked file.
 
 Chromium is Debian's (``sudo apt-get install chromium``; ``.ci/run`` installs it); Playwright
 never downloads a browser here. A missing browser is a failure, not a skip.
@@ -17,7 +18,6 @@ import math
 import os
 import shutil
 import time
-from pathlib import Path
 
 import httpx
 import pytest
@@ -136,8 +136,9 @@ def test_dashboard_drives_a_mission_and_the_emergency_stop(browser, tmp_path):
             page.wait_for_function("() => window.dashboard.chart.points.length > 40", timeout=10_000)
             mid_shot = tmp_path / "dashboard-mid-mission.png"
             page.screenshot(path=str(mid_shot))
-            DOCS_IMAGE.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(mid_shot, DOCS_IMAGE)
+            if os.environ.get("KHEPERA_UPDATE_DOCS") == "1":
+                DOCS_IMAGE.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(mid_shot, DOCS_IMAGE)
             assert page.evaluate("window.dashboard.state().trail") > 20
             progress = float(page.inner_text("#progress-text").split()[0])
             assert 5 <= progress <= 100

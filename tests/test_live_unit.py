@@ -70,7 +70,7 @@ def test_the_page_needs_no_network():
     assert {p.name for p in files} >= {"index.html", "style.css", "dashboard.js", "mapview.js", "chart.js"}
     for p in files:
         text = p.read_text(encoding="utf-8")
-        assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}", text, re.I), p.name
+        assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}", text, re.IGNORECASE), p.name
         assert "@import" not in text and "import(" not in text, p.name
 
 
@@ -208,7 +208,7 @@ def test_a_slow_client_gets_fresh_frames_at_its_pace_and_does_not_slow_the_other
         await asyncio.gather(*tasks, return_exceptions=True)
         return fast, slow, fast_stats, slow_stats
 
-    fast, slow, fast_stats, slow_stats = asyncio.run(run())
+    fast, slow, _, slow_stats = asyncio.run(run())
     assert 36 <= len(fast) <= 42, len(fast)
     assert 6 <= len(slow) <= 9, len(slow)
     assert slow_stats["skipped"] >= 20

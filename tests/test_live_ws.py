@@ -142,14 +142,13 @@ def test_several_clients_each_get_the_full_rate(stack):
 
 
 def test_the_service_stops_cleanly_with_a_live_client(tmp_path):
-    with sim_and_service(tmp_path) as s:
-        with connect(ws_url(s), open_timeout=5) as ws:
-            recv(ws)
-            recv(ws)
-            t0 = time.monotonic()
-            rc = stop_process(s.service, term_timeout=10.0)
-            took = time.monotonic() - t0
-            closed = wait_for(lambda: _closed(ws), 5.0, 0.05)
+    with sim_and_service(tmp_path) as s, connect(ws_url(s), open_timeout=5) as ws:
+        recv(ws)
+        recv(ws)
+        t0 = time.monotonic()
+        rc = stop_process(s.service, term_timeout=10.0)
+        took = time.monotonic() - t0
+        closed = wait_for(lambda: _closed(ws), 5.0, 0.05)
     # graceful: well before the SIGKILL of stop_process (uvicorn re-raises the SIGTERM it handled,
     # so the exit status is 0 or -15, never -9)
     assert rc in (0, -15) and took < 8.0, (rc, took, s.service.stderr_lines[-20:])

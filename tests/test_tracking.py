@@ -472,3 +472,25 @@ def test_plots(tmp_path):
                 plot_trace(world, {"t": [], "x": [], "y": []}, str(tmp_path / "empty.png"))):
         data = Path(out).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_robot_facing_away_turns_on_the_spot_first():
+    """A mission that starts with the robot facing away from the path (the dashboard's second
+    mission, reversed) must not swing round at speed: the reference turns on the spot first."""
+    from nav.planning import plan
+    from nav.scenarios import scenario
+
+    s = scenario("table-1")
+    res = plan(s.map, (3000.0, 3000.0), (800.0, 600.0), "auto")
+    assert res.ok
+    ref = Reference(res.segments, cruise_speed_mm_s=450, start_point=(3000.0, 3000.0), heading=0.75)
+    first = ref.sample(0.05)
+    assert first.v == 0.0 and abs(first.w) > 0.5  # turning on the spot
+    sim = simulate(res, s.map, (3000.0, 3000.0, 0.75), speed_mm_s=450)
+    assert sim.reached
+    assert sim.max_lateral_error_mm < 20.0
+    assert sim.min_clearance_mm >= 0.0
+    # a small heading difference (the paper's start) is left to the controller
+    ref2 = Reference(res.segments, cruise_speed_mm_s=450, start_point=(3000.0, 3000.0),
+                     heading=ref.start_heading + 0.5)
+    assert ref2.duration_s < ref.duration_s

@@ -76,7 +76,10 @@ class Reference:
     the wheel speed limit the reference may use, 0 < headroom <= 1), ``max_w_rad_s`` (optional
     limit on |w_r|), ``corner_turn_rate_rad_s`` (turning rate on the spot at corners),
     ``start_point`` and ``heading`` (for a path that is a single point: where it is and which
-    heading the reference holds; default the first piece's start and heading 0).
+    heading the reference holds; default the first piece's start and heading 0). ``heading`` is
+    also the robot's heading at the start: when it differs from the path's first heading by more
+    than ``start_turn_min_rad`` (default pi/2: the robot faces away from the path), the reference
+    first turns on the spot, as at a corner, instead of asking the controller to swing round.
     """
 
     def __init__(
@@ -88,6 +91,7 @@ class Reference:
         wheel_headroom: float = 0.8,
         max_w_rad_s: float | None = None,
         corner_turn_rate_rad_s: float = 1.5,
+        start_turn_min_rad: float = math.pi / 2,
         start_point: tuple[float, float] | None = None,
         heading: float | None = None,
         grid_step_mm: float = 2.0,
@@ -142,7 +146,12 @@ class Reference:
                     off -= math.copysign(2.0 * math.pi, turn)
                     turn = (h0 + off) - prev_end
             offsets.append(off)
-            corner_turn.append(turn if len(offsets) > 1 and abs(turn) > CORNER_RAD else 0.0)
+            if len(offsets) == 1:
+                # the robot's own heading (``heading``) vs the path's: turn on the spot first
+                # when the robot faces away from the path by more than ``start_turn_min_rad``
+                corner_turn.append(turn if heading is not None and abs(turn) > start_turn_min_rad else 0.0)
+            else:
+                corner_turn.append(turn if abs(turn) > CORNER_RAD else 0.0)
             prev_end = p.heading_at(p.length) + off
         self._offsets = offsets
         if pieces:
@@ -212,9 +221,11 @@ class Reference:
         # corners: insert a dwell interval (s fixed, v = 0) turning on the spot
         dwell = np.zeros(len(ds), dtype=bool)
         dwell_turn = np.zeros(len(ds))
-        if any(corner_turn[1:]):
+        if any(corner_turn):
             new_s, new_v, new_dt, new_acc, new_piece, new_dwell, new_turn = [s[0]], [v[0]], [], [], [], [], []
             corner_at = {int(starts[k - 1]): corner_turn[k] for k in range(1, n_pieces) if corner_turn[k] != 0.0}
+            if corner_turn[0] != 0.0:
+                corner_at[0] = corner_turn[0]
             for i in range(len(ds)):
                 if i in corner_at:
                     turn = corner_at[i]

@@ -45,7 +45,7 @@ from starlette.concurrency import run_in_threadpool
 from service.deps import get_ctx
 from service.errors import ApiError
 
-__all__ = ["FRAME_HZ", "LiveHub", "STATIC_DIR", "router", "send_frames"]
+__all__ = ["FRAME_HZ", "STATIC_DIR", "LiveHub", "router", "send_frames"]
 
 log = logging.getLogger(__name__)
 

@@ -350,7 +350,8 @@ def _start(settings: Settings, backend: RobotInterface | None, zenoh_enabled: bo
         closers.append(bus.close)
         hal = backend if backend is not None else _make_backend(settings, session)
         loop_cb = LoopCallbacks()
-        loop = ControlLoop(hal, settings.control_hz, settings.stale_s, loop_cb, rt_priority=settings.rt_priority)
+        loop = ControlLoop(hal, settings.control_hz, settings.stale_s, loop_cb, rt_priority=settings.rt_priority,
+                           manage_gc=settings.loop_gc)
         writer = StoreWriter(store)
         maps = MapRegistry(store, settings.map_limits())
         manager = MissionManager(settings, store, writer, hal, loop, bus, maps)

@@ -107,6 +107,10 @@ class Settings(BaseSettings):
     rt_priority: int = Field(
         10, ge=0, le=99, description="SCHED_FIFO priority of the control thread when permitted (0: off)"
     )
+    loop_gc: bool = Field(
+        True, description="collect Python's garbage from the control thread between ticks (automatic GC off; "
+        "full collections only while idle) instead of at arbitrary moments that delay ticks",
+    )
     switch_interval_ms: float = Field(
         0.5, gt=0, le=100, description="Python thread switch interval (the control thread's GIL latency)"
     )
@@ -234,11 +238,15 @@ _FLAGS: list[tuple[str, str, dict]] = [
     ("--goal-timeout-s", "goal_timeout_s", {"type": float, "metavar": "S", "help": "settling time allowed (20)"}),
     ("--rt-priority", "rt_priority", {"type": int, "metavar": "N",
                                       "help": "real-time priority of the control thread, 0 = off (10)"}),
+    ("--python-gc", "loop_gc", {"action": "store_const", "const": False,
+                                "help": "leave Python's garbage collection automatic (default: between control ticks)"}),
     ("--trace-hz", "trace_hz", {"type": float, "metavar": "HZ", "help": "stored trace rate (10)"}),
     ("--state-hz", "state_hz", {"type": float, "metavar": "HZ", "help": "mission/state rate while running (5)"}),
     ("--max-obstacles", "max_obstacles", {"type": int, "metavar": "N", "help": "map limit (5000)"}),
     ("--max-points-per-polygon", "max_points_per_polygon", {"type": int, "metavar": "N", "help": "map limit (1000)"}),
     ("--max-total-points", "max_total_points", {"type": int, "metavar": "N", "help": "map limit (100000)"}),
+    ("--max-abs-coordinate", "max_abs_coordinate_mm", {"type": float, "metavar": "MM",
+                                                       "help": "largest |x| or |y| in maps, goals, poses (1e7)"}),
     ("--max-request-bytes", "max_request_bytes", {"type": int, "metavar": "N",
                                                    "help": "largest request body accepted (16777216)"}),
     ("--api-token", "api_token", {"metavar": "TOKEN",

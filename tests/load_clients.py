@@ -63,7 +63,7 @@ async def _client(url: str, mission: str, deadline: float, think_s: float, out: 
     paths = [f"/missions/{mission}", "/robot", f"/missions/{mission}", "/control/stats"]
     i = k  # the clients start at different places of the cycle
     await asyncio.sleep(delay_s)
-    first = True
+    first = first_request = True
     async with httpx.AsyncClient(base_url=url, timeout=10.0, limits=httpx.Limits(max_connections=1)) as c:
         while time.monotonic() < deadline:
             if first:
@@ -76,6 +76,9 @@ async def _client(url: str, mission: str, deadline: float, think_s: float, out: 
                 r = await c.get(path)
                 dt = time.monotonic() - t0
                 out["latencies"].append(dt)
+                if first_request:
+                    out["first_ms"].append(dt)
+                first_request = False
                 out["by_path"][path.split("/m-")[0]] = out["by_path"].get(path.split("/m-")[0], 0) + 1
                 why = None
                 if r.status_code != 200:
@@ -103,7 +106,7 @@ async def run(url: str, mission: str, clients: int, duration: float, think_s: fl
     """The clients start one after the other over ``ramp_s`` (as real ones would, not all in the
     same millisecond); once every one of them is polling, ``all clients polling`` is printed and
     the ``duration`` s of steady load begin."""
-    out = {"ok": 0, "bad": 0, "errors": 0, "examples": [], "latencies": [], "by_path": {}}
+    out = {"ok": 0, "bad": 0, "errors": 0, "examples": [], "latencies": [], "by_path": {}, "first_ms": []}
     t0 = time.monotonic()
     deadline = t0 + ramp_s + duration
     count = {"n": 0}
@@ -118,6 +121,8 @@ async def run(url: str, mission: str, clients: int, duration: float, think_s: fl
                            for k in range(clients)))
     elapsed = time.monotonic() - t0
     lat = sorted(out.pop("latencies"))
+    first = out.pop("first_ms")
+    out["first_request_max_ms"] = round(1e3 * max(first), 2) if first else None
 
     def pct(q: float) -> float:
         return round(1e3 * lat[min(len(lat) - 1, int(q * len(lat)))], 2) if lat else 0.0

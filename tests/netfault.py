@@ -73,7 +73,7 @@ class PausableProxy:
         except OSError:
             pass
 
-    def __enter__(self) -> "PausableProxy":
+    def __enter__(self):  # -> PausableProxy
         return self
 
     def __exit__(self, *exc) -> None:

@@ -29,7 +29,14 @@ import httpx
 import pytest
 
 from tests.netfault import PausableProxy
-from tests.procs import JsonCollector, free_port, query_json, start_sim_robot, wait_for, zenoh_session
+from tests.procs import (
+    JsonCollector,
+    free_port,
+    query_json,
+    start_sim_robot,
+    wait_for,
+    zenoh_session,
+)
 from tests.test_service_support import (
     FAR_GOAL,
     OPEN_MAP,

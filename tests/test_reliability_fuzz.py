@@ -18,10 +18,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hal.protocol import MAX_LINE, REPLY_COUNTS, ProtocolError, encode_set_speed, parse_command, parse_reply
+from hal.protocol import (
+    MAX_LINE,
+    REPLY_COUNTS,
+    ProtocolError,
+    encode_set_speed,
+    parse_command,
+    parse_reply,
+)
 from tests.test_service_support import figure
 
-EXAMPLES = 150
+EXAMPLES = 500
 _runs = {"n": 0}
 
 _valid = st.sampled_from([b"B\n", b"E\n", b"H\n", b"N\n", b"V\n", b"G,0,0\n", b"E\r\n"]) | st.builds(

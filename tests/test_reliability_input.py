@@ -315,3 +315,24 @@ def test_the_table_covers_each_kind_of_bad_input():
                  "over-limit", "too-many"):
         assert any(kind in n for n in names), kind
     assert len(CASES) >= 100
+
+
+def test_documented_limits_match_the_code():
+    """docs/reliability.md's limits table: each setting's default and flag are the code's."""
+    from service.settings import Settings, build_parser
+    from tests.procs import ROOT
+
+    text = (ROOT / "docs" / "reliability.md").read_text()
+    table = text.split("### Limits", 1)[1].split("\n\n| limit |", 1)[1].split("\n\n", 1)[0]
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table.splitlines()[2:]
+            if line.startswith("|")]
+    flags = {opt for a in build_parser()._actions for opt in a.option_strings}
+    seen = set()
+    for row in rows:
+        setting, flag, default = row[-4].strip("`"), row[-3].strip("`"), row[-2]
+        assert setting in Settings.model_fields, setting
+        assert float(default) == float(Settings.model_fields[setting].default), (setting, default)
+        assert flag in flags, flag
+        seen.add(setting)
+    assert {"max_request_bytes", "max_obstacles", "max_points_per_polygon", "max_total_points",
+            "max_abs_coordinate_mm", "max_speed_mm_s"} <= seen

@@ -20,7 +20,13 @@ import httpx
 import pytest
 
 from tests.procs import free_port, start_sim_robot, wait_for
-from tests.test_service_support import OPEN_MAP, START, figure, start_service, wait_connected
+from tests.test_service_support import (
+    OPEN_MAP,
+    START,
+    figure,
+    start_service,
+    wait_connected,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
@@ -53,7 +59,7 @@ def _burst(url: str, stop: threading.Event, maps: list, missions: list, errors: 
 
 
 def _integrity(db: str) -> None:
-    out = subprocess.run(["sqlite3", db, "PRAGMA integrity_check;"], capture_output=True, text=True, timeout=30)
+    out = subprocess.run(["sqlite3", db, "PRAGMA integrity_check;"], check=False, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and out.stdout.strip() == "ok", (out.stdout, out.stderr)
     with sqlite3.connect(db) as conn:
         assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
@@ -78,7 +84,7 @@ def test_kill_9_under_a_burst_of_writes_loses_nothing(tmp_path):
                 for t in threads:
                     t.start()
                 # kill once writes are flowing, at a random moment
-                assert wait_for(lambda: len(maps) >= 5 and len(missions) >= 5, 10.0)
+                assert wait_for(lambda m=maps, n=missions: len(m) >= 5 and len(n) >= 5, 10.0)
                 time.sleep(random.uniform(0.2, 0.8))
                 proc.kill()
                 t_kill = time.monotonic()

@@ -23,11 +23,17 @@ import time
 
 import pytest
 
-from tests.test_service_support import OPEN_MAP, figure, sim_and_service, wait_connected, wait_terminal
+from tests.test_service_support import (
+    OPEN_MAP,
+    figure,
+    sim_and_service,
+    wait_connected,
+    wait_terminal,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 
-MAX_EXAMPLES = 25
+MAX_EXAMPLES = 50
 SEED = 5
 
 
@@ -45,7 +51,7 @@ def test_openapi_schema_property_based(tmp_path):
                "--workers", "2", "--request-timeout", "20", "--no-color", "--suppress-health-check", "all",
                "--generation-database", "none", "--report", "junit", "--report-dir", str(tmp_path / "report")]
         t0 = time.monotonic()
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path,
+        out = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=120, cwd=tmp_path,
                              env={**os.environ, "SCHEMATHESIS_TELEMETRY": "false", "NO_COLOR": "1"})
         elapsed = time.monotonic() - t0
         text = out.stdout + out.stderr

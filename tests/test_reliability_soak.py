@@ -15,7 +15,13 @@ import pytest
 
 from nav.world import Map
 from tests.procs import managed_process
-from tests.test_service_support import figure, odom_clearance, scenario, sim_and_service, wait_terminal
+from tests.test_service_support import (
+    figure,
+    odom_clearance,
+    scenario,
+    sim_and_service,
+    wait_terminal,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 

@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import hmac
 import json
 import re
@@ -26,14 +25,13 @@ import pytest
 
 from service.deps import token_ok
 from service.settings import DEFAULT_CONNECT, DEFAULT_LISTEN, Settings, parse_settings
-from tests.procs import free_port, managed_process, python_env, start_sim_robot
+from tests.procs import free_port, managed_process, python_env
 from tests.test_service_support import (
     OPEN_MAP,
     START,
     listening_sockets,
     service_cmd,
     sim_and_service,
-    wait_connected,
     wait_terminal,
 )
 
@@ -50,7 +48,8 @@ def test_defaults_bind_to_loopback_only(monkeypatch):
     assert s.listen_endpoints == [DEFAULT_LISTEN] == ["tcp/127.0.0.1:7448"]
     assert s.connect_endpoints == [DEFAULT_CONNECT] == ["tcp/127.0.0.1:7447"]
     assert s.api_token is None
-    from sim_robot.__main__ import DEFAULT_LISTEN as SIM_LISTEN, build_parser
+    from sim_robot.__main__ import DEFAULT_LISTEN as SIM_LISTEN
+    from sim_robot.__main__ import build_parser
 
     assert SIM_LISTEN == "tcp/127.0.0.1:7447"
     assert build_parser().parse_args([]).protocol_host == "127.0.0.1"
@@ -64,7 +63,7 @@ def test_defaults_bind_to_loopback_only(monkeypatch):
 def _other_addresses() -> list[str]:
     """This machine's IPv4 addresses outside 127.0.0.0/8 (``ip -4 addr``)."""
     try:
-        out = subprocess.run(["ip", "-4", "-o", "addr", "show"], capture_output=True, text=True, timeout=5).stdout
+        out = subprocess.run(["ip", "-4", "-o", "addr", "show"], check=False, capture_output=True, text=True, timeout=5).stdout
     except (OSError, subprocess.SubprocessError):
         return []
     return [a for a in re.findall(r"inet (\d+\.\d+\.\d+\.\d+)/", out) if not a.startswith("127.")]
@@ -132,7 +131,7 @@ def test_token_check_is_constant_time_and_bearer_only(monkeypatch):
 @pytest.mark.parametrize("token", ["", "has space", "naïve", "semi;colon"])
 def test_unusable_tokens_are_refused_at_start(token):
     out = subprocess.run([sys.executable, "-m", "service", "--api-token", token, "--port", "0"],
-                         capture_output=True, text=True, timeout=30, env=python_env())
+                         check=False, capture_output=True, text=True, timeout=30, env=python_env())
     assert out.returncode == 2 and "api_token" in out.stderr and "\n" not in out.stderr.strip(), out.stderr
     assert token not in out.stderr or not token
 
@@ -238,15 +237,17 @@ def test_mission_client_sends_the_token(tmp_path, monkeypatch):
 
         def submit(extra=(), env_token=None):
             e = dict(env, **({"KHEPERA_API_TOKEN": env_token} if env_token else {}))
-            return subprocess.run([*base, *extra], capture_output=True, text=True, timeout=60, env=e)
+            return subprocess.run([*base, *extra], check=False, capture_output=True, text=True, timeout=60, env=e)
 
         out = submit(["--goal", "900,700"])
         assert out.returncode == 2 and "unauthorized" in out.stderr, (out.returncode, out.stderr)
         out = submit(["--goal", "900,700", "--token", "wrong"])
         assert out.returncode == 2 and "unauthorized" in out.stderr
-        out = submit(["--goal", "900,700", "--token", TOKEN, "--follow"])
+        out = submit(["--goal", "900,700", "--speed", "500", "--token", TOKEN, "--follow"])
         assert out.returncode == 0, out.stderr
         assert json.loads(out.stdout)["state"] == "succeeded"
-        out = submit(["--goal", "200,300", "--follow", "--preempt"], env_token=TOKEN)
+        out = submit(["--goal", "200,300", "--preempt"], env_token=TOKEN)  # accepted: exit 0
         assert out.returncode == 0, out.stderr
-        assert json.loads(out.stdout)["state"] == "succeeded"
+        mid = json.loads(out.stdout)["id"]
+        r = st.client.post(f"/missions/{mid}/cancel", headers={"Authorization": f"Bearer {TOKEN}"})
+        assert r.status_code == 200, r.text

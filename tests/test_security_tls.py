@@ -26,8 +26,21 @@ import pytest
 import zenoh
 
 from hal.zenoh_config import make_config
-from tests.procs import ROOT, SIM_READY, JsonCollector, free_port, managed_process, query_json
-from tests.test_service_support import OPEN_MAP, START, start_service, wait_connected, wait_terminal
+from tests.procs import (
+    ROOT,
+    SIM_READY,
+    JsonCollector,
+    free_port,
+    managed_process,
+    query_json,
+)
+from tests.test_service_support import (
+    OPEN_MAP,
+    START,
+    start_service,
+    wait_connected,
+    wait_terminal,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
@@ -35,7 +48,7 @@ DOC_DIR = "/etc/khepera-nav/tls/"
 
 
 def _openssl(*args: str, cwd: Path) -> None:
-    out = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True, timeout=30)
+    out = subprocess.run(["openssl", *args], check=False, cwd=cwd, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
 
 

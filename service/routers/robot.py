@@ -84,4 +84,5 @@ def set_pose(req: RobotPoseRequest, ctx=Depends(get_ctx)) -> dict:
             responses={200: doc(ControlStatsDoc)})
 async def control_stats(window_s: float | None = Query(None, gt=0, le=3600), ctx=Depends(get_ctx)) -> dict:
     return {**ctx.loop.stats.summary(window_s), "mission_active": ctx.loop.run is not None,
-            "scheduling": ctx.loop.scheduling}
+            "scheduling": ctx.loop.scheduling,
+            "gc": {"in_control_loop": ctx.loop.manage_gc, "young_max_ms": round(ctx.loop.gc_max_ms, 3)}}

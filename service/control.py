@@ -517,13 +517,14 @@ class ControlLoop:
         except (AttributeError, OSError):
             pass
 
-    def _collect(self, now: float) -> None:
+    def _collect(self, now: float) -> int:
         """Python's automatic garbage collection runs whenever an allocation crosses a threshold, in
         whichever thread, and a collection of the older generations holds the GIL for tens of
         milliseconds: measured, that delayed ticks by 15-50 ms under request load. With
         ``manage_gc`` the automatic collection is off and this thread collects right after a
         tick, in its slack: the young generation every tick (about a millisecond), the middle
-        one every 10 ticks, a full collection only while no mission runs (every 5 s)."""
+        one every 10 ticks, a full collection only while no mission runs (every 5 s; the idle
+        period it lengthens is left out of the statistics). Returns the generation collected."""
         import gc
 
         self._gc_ticks += 1
@@ -534,6 +535,7 @@ class ControlLoop:
         gc.collect(gen)
         if gen < 2:
             self.gc_max_ms = max(self.gc_max_ms, 1e3 * (time.monotonic() - t))
+        return gen
 
     def _main(self) -> None:
         self._raise_priority()
@@ -571,7 +573,8 @@ class ControlLoop:
             last_start = start
             if self.manage_gc:
                 try:
-                    self._collect(end)
+                    if self._collect(end) == 2:
+                        last_start = None  # idle: the next period is not a control period
                 except Exception:  # noqa: BLE001 - never lose the loop to the collector
                     log.exception("garbage collection failed")
             next_deadline += period

@@ -59,15 +59,16 @@ def _burst(url: str, stop: threading.Event, maps: list, missions: list, errors: 
 
 
 def _integrity(db: str) -> None:
-    out = subprocess.run(["sqlite3", db, "PRAGMA integrity_check;"], check=False, capture_output=True, text=True, timeout=30)
-    assert out.returncode == 0 and out.stdout.strip() == "ok", (out.stdout, out.stderr)
+    if shutil.which("sqlite3"):  # the command-line shell, when the machine has it (Debian: sqlite3)
+        out = subprocess.run(["sqlite3", db, "PRAGMA integrity_check;"], check=False, capture_output=True, text=True,
+                             timeout=30)
+        assert out.returncode == 0 and out.stdout.strip() == "ok", (out.stdout, out.stderr)
     with sqlite3.connect(db) as conn:
         assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
         assert conn.execute("PRAGMA foreign_key_check").fetchall() == []
 
 
 def test_kill_9_under_a_burst_of_writes_loses_nothing(tmp_path):
-    assert shutil.which("sqlite3"), "the sqlite3 shell is needed (apt-get install sqlite3)"
     db = str(tmp_path / "burst.db")
     sim_port = free_port()
     connect = [f"tcp/127.0.0.1:{sim_port}"]

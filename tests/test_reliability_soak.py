@@ -31,6 +31,10 @@ THINK_MS = 20.0
 SPEED = 400.0
 #: the clients connect one after the other over this time (and the 20 s begin once all poll)
 RAMP_S = 1.0
+#: the clients stand for other machines: on this 2-core box their own CPU use (about one core
+#: for 50 asyncio clients) must not take the CPU from the service while it holds the GIL, so
+#: their process runs at the lowest priority
+LOAD_NICE = 19
 
 
 def test_mission_succeeds_with_50_clients_polling_and_no_overrun(tmp_path):
@@ -44,7 +48,7 @@ def test_mission_succeeds_with_50_clients_polling_and_no_overrun(tmp_path):
         mid = r.json()["id"]
         wait_terminal(st.client, mid, 10, states=("running",))
         cmd = [sys.executable, "-m", "tests.load_clients", st.url, "--mission", mid, "--clients", str(CLIENTS),
-               "--duration", str(DURATION_S), "--think-ms", str(THINK_MS), "--ramp-s", str(RAMP_S)]
+               "--duration", str(DURATION_S), "--think-ms", str(THINK_MS), "--ramp-s", str(RAMP_S), "--nice", str(LOAD_NICE)]
         with managed_process(cmd, r"^all clients polling", 15.0) as load:
             before = st.client.get("/control/stats").json()
             load.wait(DURATION_S + 30)

@@ -22,7 +22,7 @@ def create_map(response: Response, doc: MapDocument = Body(...), ctx=Depends(get
 
 @router.get("/maps", summary="Stored maps, newest first", response_model=None,
             responses={200: doc(list[MapSummary])})
-async def list_maps(limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0), ctx=Depends(get_ctx)) -> list[dict]:
+async def list_maps(limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=1_000_000_000), ctx=Depends(get_ctx)) -> list[dict]:
     return ctx.maps.list(limit, offset)
 
 

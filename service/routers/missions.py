@@ -38,7 +38,7 @@ def create_mission(req: MissionRequest, response: Response, ctx=Depends(get_ctx)
 @router.get("/missions", summary="Missions, newest first", response_model=None,
             responses={200: doc(list[MissionDocument])})
 async def list_missions(
-    state: State | None = Query(None), limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
+    state: State | None = Query(None), limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=1_000_000_000),
     ctx=Depends(get_ctx),
 ) -> list[dict]:
     return ctx.missions.list(state, limit, offset)

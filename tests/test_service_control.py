@@ -47,18 +47,20 @@ def test_cancel_and_emergency_stop_halt_the_wheels_within_200_ms(stack, how):
     cmds = stack.collector("cmd/wheels")
     states = stack.collector("mission/state")
     mid = start_mission(stack)
-    t_req = time.monotonic()
+    t_req, t_req_wall = time.monotonic(), time.time()
     r = stack.client.post(f"/missions/{mid}/cancel" if how == "cancel" else "/robot/stop")
-    t_resp = time.monotonic()
+    t_resp, t_resp_wall = time.monotonic(), time.time()
     assert r.status_code == 200, r.text
     doc = r.json() if how == "cancel" else r.json()["mission"]
     expected = ("canceled", None) if how == "cancel" else ("failed", "emergency_stop")
     assert doc["state"] == expected[0] and doc["id"] == mid
     if expected[1]:
         assert doc["error"]["code"] == expected[1]
-    # the zero command was sent before the reply
-    zero = [t for t, _, d in cmds.samples if t_req <= t and d["vl"] == 0.0 and d["vr"] == 0.0]
-    assert zero and zero[0] <= t_resp + 0.005
+    # the zero command was sent before the reply: judged by the command's own stamp (sender
+    # clock), since its delivery to this subscriber may lag on a loaded machine
+    zero = cmds.wait_until(lambda d: d["vl"] == 0.0 and d["vr"] == 0.0 and d["stamp"] >= t_req_wall - 0.001,
+                           1.0, since=t_req)
+    assert zero is not None and zero["stamp"] <= t_resp_wall + 0.005
     assert odom.wait_until(lambda d: abs(d["vl"]) < 1 and abs(d["vr"]) < 1, 1.0, since=t_resp)
     t_still = first_still_after(odom, t_resp)
     latency = t_still - t_resp

@@ -45,14 +45,20 @@ def _num(doc: dict, name: str) -> float:
     return f
 
 
-def parse_wheel_command(payload: bytes) -> tuple[float, float, int | None]:
-    """(vl, vr, seq) from a ``cmd/wheels`` payload; ValueError if unusable."""
+def _json_object(payload: bytes) -> dict:
+    """The JSON object a payload holds; ValueError if it holds anything else."""
     try:
         doc = json.loads(payload)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"not JSON: {exc}") from None
     if not isinstance(doc, dict):
         raise ValueError("not a JSON object")
+    return doc
+
+
+def parse_wheel_command(payload: bytes) -> tuple[float, float, int | None]:
+    """(vl, vr, seq) from a ``cmd/wheels`` payload; ValueError if unusable."""
+    doc = _json_object(payload)
     try:
         vl, vr = _num(doc, "vl"), _num(doc, "vr")
     except KeyError as exc:
@@ -63,12 +69,7 @@ def parse_wheel_command(payload: bytes) -> tuple[float, float, int | None]:
 
 def parse_pose(payload: bytes) -> tuple[float, float, float]:
     """(x, y, theta) from a ``sim/pose`` set request (theta defaults to 0)."""
-    try:
-        doc = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"not JSON: {exc}") from None
-    if not isinstance(doc, dict):
-        raise ValueError("not a JSON object")
+    doc = _json_object(payload)
     try:
         x, y = _num(doc, "x"), _num(doc, "y")
         theta = _num(doc, "theta") if "theta" in doc else 0.0

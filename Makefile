@@ -31,6 +31,8 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_planners.py --out bench/results/planners.md
 	$(BIN)/python bench/bench_zenoh_latency.py
 	$(BIN)/python bench/bench_service.py
+	$(BIN)/python bench/bench_paper_strategies.py
+	$(BIN)/python bench/bench_tracking.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

@@ -2,12 +2,17 @@
 
 Two dialects, chosen by the robot URL (:func:`parse_robot_url`):
 
-- ``tcp://HOST:PORT``, ``serial:///dev/ttyUSB0``: our agent ``khepera-agent`` (agent/),
-  protocol revision 2. At connection the backend sends ``Y`` (hello: revision 2, the agent's
-  deadman time, the owner) and refuses anything else; the agent stops the wheels by itself
-  (deadman 250 ms, connection closed). ``?stream=1`` turns on the agent's streaming mode
-  (``W``: odometry pushed at 100 Hz, IR at 50 Hz, ultrasonic at 10 Hz) instead of polling;
-  the default is polled (see ``STREAM_DEFAULT`` and docs/agent-protocol.md, "Streaming").
+- ``tcp://HOST:PORT``, ``serial:///dev/ttyUSB0``: our agent ``khepera-agent`` (agent/), protocol
+  revision 2 or revision 1, told apart at connection: the backend sends ``Y`` (revision 2's
+  hello: revision, the agent's deadman time, the owner); a revision-1 agent answers it with
+  its error ``z,unknown_command`` and the backend speaks revision 1 on that link; ``$`` (K-Team's
+  stock server) is refused with a message naming the ``kh4server+`` URL. ``?rev=1`` / ``?rev=2``
+  skips the detection and insists on that revision. The agent stops the wheels by itself in both
+  revisions (deadman 250 ms, connection closed). Revision 2 streams by default (``W``: odometry
+  pushed at 100 Hz, IR at 50 Hz, ultrasonic at 10 Hz; ``?stream=0`` polls instead, see
+  ``STREAM_DEFAULT`` and docs/agent-protocol.md, "Streaming"). Revision 1 has no streaming and
+  no ultrasonic: it is polled every tick (``D``, ``H``, ``E``), :meth:`ultrasonic_reading` stays
+  None (perception works on the IR ring alone) and :meth:`ground` None (8 IR values only).
 - ``kh4server+tcp://HOST:PORT``, ``kh4server+serial:///dev/ttyUSB0``: K-Team's stock
   ``kh4server`` (libkhepera templates), exactly: the stock letters only, ``$`` errors, **no
   deadman** (a controller that dies leaves the wheels turning): the backend logs a WARNING at
@@ -35,8 +40,8 @@ when one is given (then :attr:`pose_known` is True), else from (0, 0, 0) with
 :attr:`pose_known` False until :meth:`reset_pose` (or :meth:`set_pose`).
 
 Safety on this side: a command older than ``command_timeout_s`` is replaced by zero speeds;
-``close()`` sends ``D,0,0`` first. A ``D`` refused with ``$,not_owner`` (another connection
-owns the wheels) is counted in ``refused``.
+``close()`` sends ``D,0,0`` first. A ``D`` refused with ``$,not_owner`` (``z,not_owner`` in
+revision 1: another connection owns the wheels) is counted in ``refused``.
 
 Failures: a garbled reply is counted (``garbled``, ``agent_errors``) and that sample skipped; a
 timeout or a closed link marks the link down and the base reconnects with exponential backoff.
@@ -56,15 +61,18 @@ from pathlib import Path
 from hal.base import HalError, RobotDisconnected, RobotState, WheelCommand
 from hal.polling import Backoff, PollingBackend
 from hal.protocol import (
+    IR_RING_COUNT,
     MAX_SPEED_UNITS,
     PROTOCOL_VERSION,
     PULSE_TO_MM,
+    REV1_VERSION,
     SPEED_UNIT_MM_S,
     AgentError,
     ProtocolError,
     encode_command,
     encode_set_speed,
     ir_values,
+    is_rev1_error,
     mm_s_to_units,
     parse_hello,
     parse_reply,
@@ -78,17 +86,21 @@ from nav.clock import SYSTEM_CLOCK, Clock
 from nav.kinematics import integrate_pose, wheels_to_unicycle, wrap_angle
 from nav.robot import KHEPERA_IV, Robot
 
-__all__ = ["DIALECT_PREFIX", "STREAM_DEFAULT", "Khepera4Backend", "RobotUrl", "load_calibration", "parse_robot_url"]
+__all__ = ["DIALECT_PREFIX", "REVISIONS", "STREAM_DEFAULT", "Khepera4Backend", "RobotUrl", "load_calibration",
+           "parse_robot_url"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_URL = "tcp://127.0.0.1:50007"
 #: URL scheme prefix of K-Team's stock server
 DIALECT_PREFIX = "kh4server+"
-#: streaming mode by default (``?stream=``): off. On loopback polled odometry is fresher
-#: (0.24 ms versus 5.5 ms command-to-odometry p50) and streaming only wins with a slow link
-#: (3 ms one way: 13 ms versus 23 ms): docs/benchmarks.md, "Robot agent: polled versus streaming".
-STREAM_DEFAULT = False
+#: streaming mode by default (``?stream=``) with a revision-2 agent: on (issue 11: the controller
+#: sends only ``D`` and reads the newest pushed odometry, its tick never blocks on three round
+#: trips). Polling sees a command's effect sooner on bare loopback, streaming on any link with a
+#: few ms of delay, as Wi-Fi: docs/benchmarks.md, "Robot agent: polled versus streaming".
+STREAM_DEFAULT = True
+#: agent protocol revisions the backend speaks (``?rev=``; none given: detected at connection)
+REVISIONS = (1, 2)
 #: streaming periods asked with ``W,1,o,i,u`` (ms): odometry, IR, ultrasonic
 STREAM_PERIODS_MS = (10, 20, 100)
 #: a stream: without an ``@o`` line for this long, poll ``R``/``E`` instead for that tick (s)
@@ -101,12 +113,15 @@ US_NEAR_CM, US_NOTHING_CM, US_DISABLED_CM = 0, 1000, 2000
 @dataclasses.dataclass(frozen=True)
 class RobotUrl:
     """A parsed robot URL: the dialect, the transport URL, whether it is a network link, and
-    the options of its query (``stream``)."""
+    the options of its query (``stream``; ``revision``: 1, 2 or None = detect at connection;
+    ``stream_given``: whether ``stream`` was in the URL)."""
 
     dialect: str  # "agent" | "kh4server"
     transport_url: str
     network: bool
     stream: bool
+    revision: int | None = None
+    stream_given: bool = False
 
 
 def _flag(value: str, name: str, url: str) -> bool:
@@ -119,9 +134,11 @@ def _flag(value: str, name: str, url: str) -> bool:
 
 
 def parse_robot_url(url: str) -> RobotUrl:
-    """``tcp://H:P[?stream=0|1]`` / ``serial:///dev/X[?baud=B]`` (our agent, revision 2) or
+    """``tcp://H:P[?stream=0|1][&rev=1|2]`` / ``serial:///dev/X[?baud=B]`` (our agent: revision
+    2, streaming by default, or revision 1, polled; detected unless ``rev`` says) or
     ``kh4server+tcp://H:P`` / ``kh4server+serial:///dev/X`` (K-Team's stock server). Unknown
-    query options are refused (``HalError`` naming them)."""
+    query options, and ``rev=1`` with ``stream=1`` (revision 1 has no streaming), are refused
+    (``HalError`` naming them)."""
     if not isinstance(url, str) or not url:
         raise HalError(f"bad robot URL {url!r}")
     dialect = "agent"
@@ -131,10 +148,12 @@ def parse_robot_url(url: str) -> RobotUrl:
     parsed = urllib.parse.urlsplit(rest)
     if dialect == "kh4server" and parsed.scheme not in ("tcp", "serial"):
         raise HalError(f"bad robot URL {url!r}: use kh4server+tcp://HOST:PORT or kh4server+serial:///dev/DEVICE")
-    allowed = {"stream"} if dialect == "agent" else set()
+    allowed = {"stream", "rev"} if dialect == "agent" else set()
     if parsed.scheme == "serial":
         allowed |= {"baud", "baudrate"}
-    stream = STREAM_DEFAULT
+    stream = STREAM_DEFAULT if dialect == "agent" else False
+    stream_given = False
+    revision = None
     keep = []
     if parsed.scheme in ("tcp", "serial"):
         try:
@@ -147,12 +166,21 @@ def parse_robot_url(url: str) -> RobotUrl:
                            f"(allowed: {', '.join(sorted(allowed)) or 'none'})")
         for k, v in pairs:
             if k == "stream":
-                stream = _flag(v, k, url)
+                stream, stream_given = _flag(v, k, url), True
+            elif k == "rev":
+                if v.strip() not in ("1", "2"):
+                    raise HalError(f"bad robot URL {url!r}: rev={v!r} is not 1 or 2 (the agent's protocol revision)")
+                revision = int(v)
             else:
                 keep.append((k, v))
+        if revision == 1:
+            if stream and stream_given:
+                raise HalError(f"bad robot URL {url!r}: revision 1 has no streaming mode (drop stream=1, or use rev=2)")
+            stream = False
         rest = urllib.parse.urlunsplit(parsed._replace(query=urllib.parse.urlencode(keep)))
     network = parsed.scheme in ("tcp", "socket", "rfc2217")
-    return RobotUrl(dialect=dialect, transport_url=rest, network=network, stream=stream)
+    return RobotUrl(dialect=dialect, transport_url=rest, network=network, stream=stream, revision=revision,
+                    stream_given=stream_given)
 
 
 def load_calibration(path: str | Path) -> dict:
@@ -176,7 +204,7 @@ def load_calibration(path: str | Path) -> dict:
 
 
 class Khepera4Backend(PollingBackend):
-    """The Khepera IV through our agent (revision 2) or K-Team's stock kh4server.
+    """The Khepera IV through our agent (revision 2 or 1) or K-Team's stock kh4server.
 
     transport: a robot URL (see :func:`parse_robot_url`) or a :class:`~hal.transport.Transport`
     (then ``dialect`` says which protocol it carries, ``network`` whether it is a network link).
@@ -193,7 +221,10 @@ class Khepera4Backend(PollingBackend):
     encoder deltas.
     aux_period_s: period of the slower ``N`` (IR), ``G`` (ultrasonic) and ``V`` (battery) reads;
     ``None`` off.
-    stream: agent dialect only: use the streaming mode (``None``: the URL's ``stream`` option).
+    stream: agent dialect only: use revision 2's streaming mode (``None``: the URL's ``stream``
+    option, else ``STREAM_DEFAULT``); a revision-1 agent is polled whatever this says.
+    revision: agent dialect only: 1 or 2 to insist on that protocol revision, ``None`` (default,
+    or the URL's ``rev``) to detect it at every connection.
     calibration: a dict (``wheel_distance_mm``, ``encoder_scale``) or the path of a calibration
     file (:func:`load_calibration`).
     on_sample, stale_s, wait_for_link, clock, threaded, odometry_limits: see
@@ -220,6 +251,7 @@ class Khepera4Backend(PollingBackend):
         dialect: str | None = None,
         network: bool | None = None,
         stream: bool | None = None,
+        revision: int | None = None,
         calibration: dict | str | Path | None = None,
         on_sample: Callable[[RobotState], None] | None = None,
         stale_s: float = 0.5,
@@ -232,21 +264,30 @@ class Khepera4Backend(PollingBackend):
             raise HalError(f"odom_hz must be a positive number, got {odom_hz!r}")
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise HalError(f"timeout_s must be a positive number, got {timeout_s!r}")
+        stream_given = stream is not None
         if isinstance(transport, str):
             url = parse_robot_url(transport)
             if dialect is not None and dialect != url.dialect:
                 raise HalError(f"dialect {dialect!r} contradicts the robot URL {transport!r}")
             dialect = url.dialect
             network = url.network if network is None else network
+            stream_given = stream_given or url.stream_given
             stream = url.stream if stream is None else stream
+            revision = url.revision if revision is None else revision
             transport = transport_from_url(url.transport_url, timeout_s=timeout_s)
         elif not isinstance(transport, Transport):
             raise HalError(f"transport must be a Transport or a URL, got {type(transport).__name__}")
         dialect = dialect or "agent"
         if dialect not in ("agent", "kh4server"):
             raise HalError(f"dialect must be 'agent' or 'kh4server', got {dialect!r}")
+        if revision is not None and (dialect != "agent" or revision not in REVISIONS):
+            raise HalError(f"revision must be 1 or 2 (our agent's protocol), got {revision!r} for dialect {dialect!r}")
+        if stream is None:
+            stream = STREAM_DEFAULT and dialect == "agent" and revision != 1
         if stream and dialect != "agent":
             raise HalError("the stock kh4server has no streaming mode (stream=1 needs our agent)")
+        if stream and revision == 1:
+            raise HalError("revision 1 has no streaming mode (stream=1 needs a revision-2 agent)")
         if initial_pose is not None:
             pose = tuple(float(v) for v in initial_pose)
             if len(pose) != 3 or not all(math.isfinite(v) for v in pose):
@@ -277,7 +318,15 @@ class Khepera4Backend(PollingBackend):
         self._transport = transport
         self.dialect = dialect
         self.network = bool(network) if network is not None else False
+        #: streaming asked (revision 2 only); :attr:`streaming` says whether the link streams
         self.stream = bool(stream)
+        self._stream_given = stream_given
+        #: the revision insisted on (None: detected at every connection)
+        self.revision = revision
+        #: the dialect on the wire once connected: "agent" (revision 2), "rev1", "kh4server"
+        self._wire = "kh4server" if dialect == "kh4server" else "agent" if revision != 1 else "rev1"
+        self._streaming = False
+        self._rev1_noted = False
         self.robot = robot
         self.timeout_s = float(timeout_s)
         self.backoff_initial_s = self.backoff.initial_s
@@ -320,16 +369,26 @@ class Khepera4Backend(PollingBackend):
         return prefix + self._transport.describe()
 
     def open_link(self) -> None:
-        """Open the transport; agent: ``Y`` (hello, revision 2), then ``W`` when streaming;
-        both: ``B`` (firmware revision)."""
+        """Open the transport; agent: ``Y`` (hello, revision 2; a revision-1 agent answers
+        ``z,...``), then ``W`` when streaming; every dialect: ``B`` (firmware revision)."""
         t = self._transport
         t.stream_sink = self._on_stream_line if self.stream else None
+        wire = self._wire
         try:
             t.open()
             version: dict = {"dialect": self.dialect}
-            if self.dialect == "agent":
+            if self.dialect == "agent" and self.revision != 1:
+                hello = t.request(encode_command("Y"))
+                wire = "rev1" if is_rev1_error(hello) else "agent"
+                if wire == "rev1" and self.revision == 2:
+                    raise RobotDisconnected(
+                        f"the robot answers Y (hello) with {hello.strip()[:32]!r}: a revision-1 agent, and rev=2 "
+                        "was asked; drop rev=2 (or use rev=1), or update the agent (docs/real-robot.md)")
+            if wire == "rev1":
+                version.update(self._open_rev1(t))
+            elif self.dialect == "agent":
                 try:
-                    revision, deadman_ms, owner = parse_hello(t.request(encode_command("Y")))
+                    revision, deadman_ms, owner = parse_hello(hello)
                 except AgentError as exc:
                     raise RobotDisconnected(
                         f"the robot answers '$' to Y (hello): it is not our agent (K-Team's stock kh4server?); "
@@ -347,42 +406,86 @@ class Khepera4Backend(PollingBackend):
                 if self.stream:
                     periods = parse_reply(t.request(encode_command("W", 1, *STREAM_PERIODS_MS)), "w")
                     version["stream_ms"] = list(periods)
-            (firmware,) = parse_reply(t.request(encode_command("B")), "b")
+            if wire != "rev1":
+                (version["firmware"],) = parse_reply(t.request(encode_command("B")), "b")
         except HalError:
             t.close()
             raise
-        version["firmware"] = firmware
-        version["firmware_version"] = chr(ord("A") + ((firmware >> 4) & 0x0F))
-        version["firmware_revision"] = firmware & 0x0F
+        firmware = version["firmware"]
+        if firmware is not None:
+            version["firmware_version"] = chr(ord("A") + ((firmware >> 4) & 0x0F))
+            version["firmware_revision"] = firmware & 0x0F
+        streaming = self.stream and wire == "agent"
+        if wire == "rev1" and not self._rev1_noted:
+            self._rev1_noted = True
+            log.log(logging.WARNING if self._stream_given and self.stream else logging.INFO,
+                    "khepera4: %s speaks protocol revision 1: polled every tick (no streaming), no ultrasonic "
+                    "and no ground sensors (perception on the 8 IR ring sensors alone)", t.describe())
+        if not streaming:
+            t.stream_sink = None
         with self._lock:
+            self._wire = wire
+            self._streaming = streaming
             self._version = version
             self._last_sent = None
             self._stream_odo = None
             self._stream_seen = self.clock.monotonic()
         self._next_aux = self.clock.monotonic()
 
+    def _open_rev1(self, t: Transport) -> dict:
+        """Revision 1 at connection: ``B`` -> ``b,1,firmware`` (no hello, the deadman is the
+        agent's ``--deadman-ms``, 250 ms by default, not reported)."""
+        line = t.request(encode_command("B", dialect="rev1"))
+        try:
+            protocol, firmware = parse_reply(line, "b", "rev1")
+        except AgentError:
+            raise
+        except ProtocolError as exc:
+            raise RobotDisconnected(
+                f"the robot answers B with {line.strip()[:32]!r}, not revision 1's b,1,<firmware>: drop rev=1 "
+                f"(revision 2), or use {DIALECT_PREFIX}{t.describe()} for K-Team's stock server") from exc
+        if protocol != REV1_VERSION:
+            raise RobotDisconnected(f"the agent announces protocol revision {protocol} in its B reply, "
+                                    f"expected {REV1_VERSION} (rev=1)")
+        return {"protocol": REV1_VERSION, "deadman_ms": None, "owner_at_connect": None,
+                "firmware": firmware if 0 <= firmware <= 0xFF else None}
+
+    @property
+    def protocol_revision(self) -> int | None:
+        """The agent's protocol revision on the current (or last) link: 2, 1, or None (not
+        connected yet, or the stock server)."""
+        with self._lock:
+            version = self._version
+        return version.get("protocol") if version else None
+
+    @property
+    def streaming(self) -> bool:
+        """Whether the current link streams (revision 2 with ``stream``)."""
+        with self._lock:
+            return self._streaming
+
     def close_link(self, final: bool) -> None:
         if final and self._transport.is_open:
             try:
-                parse_reply(self._transport.request(encode_set_speed(0, 0)), "d")
+                parse_reply(self._transport.request(encode_set_speed(0, 0)), "d", self._wire)
             except HalError as exc:
                 self._note_error(f"final stop: {exc}")
         self._transport.close()
 
     def write_command(self, command: WheelCommand) -> None:
         """``D`` with the command in firmware units, clamped to the robot's limit; a
-        ``$,not_owner`` refusal is counted (``refused``), nothing moved."""
+        ``$,not_owner`` (``z,not_owner``) refusal is counted (``refused``), nothing moved."""
         lim = self._speed_limit_units
         units = (max(-lim, min(lim, mm_s_to_units(command.vl))), max(-lim, min(lim, mm_s_to_units(command.vr))))
         try:
-            parse_reply(self._transport.request(encode_set_speed(*units)), "d")
+            parse_reply(self._transport.request(encode_set_speed(*units)), "d", self._wire)
         except AgentError as exc:
             if exc.reason != "not_owner":
                 raise
             # another connection owns the wheels: our command was refused (nothing moved)
             with self._lock:
                 self._stats["refused"] += 1
-                self._last_error = "command refused: another controller owns the wheels ($,not_owner)"
+                self._last_error = "command refused: another controller owns the wheels (not_owner)"
         else:
             with self._lock:
                 self._last_sent = units
@@ -390,7 +493,7 @@ class Khepera4Backend(PollingBackend):
     def poll(self, now: float) -> RobotState | None:
         t = self._transport
         state = None
-        if self.stream and self._enc is not None:  # the first counters are polled: the baseline
+        if self._streaming and self._enc is not None:  # the first counters are polled: the baseline
             t.collect()
             with self._lock:
                 got, self._stream_odo = self._stream_odo, None
@@ -411,11 +514,13 @@ class Khepera4Backend(PollingBackend):
         return state
 
     def _poll_encoders(self, t: Transport) -> RobotState:
-        left, right = parse_reply(t.request(encode_command("R")), "r")
+        wire = self._wire
+        enc = "H" if wire == "rev1" else "R"  # revision 1 reads the encoders with H
+        left, right = parse_reply(t.request(encode_command(enc, dialect=wire)), enc, wire)
         t_enc, w_enc = self.clock.monotonic(), self.clock.time()  # the sample's time: its encoder read
         speeds = None
         if self.poll_speeds:
-            el, er = parse_reply(t.request(encode_command("E")), "e")
+            el, er = parse_reply(t.request(encode_command("E", dialect=wire)), "e", wire)
             speeds = (units_to_mm_s(el) * self.encoder_scale, units_to_mm_s(er) * self.encoder_scale)
         return self._integrate(left, right, t_enc, speeds, w_enc)
 
@@ -451,12 +556,12 @@ class Khepera4Backend(PollingBackend):
             "deadman": self.has_deadman,
             "warning": None if self.has_deadman else
             "K-Team's stock kh4server has no deadman: the wheels keep turning if this controller dies",
-            "streaming": self.stream,
+            "streaming": self._streaming,
             "sent_units": list(cmd_units) if cmd_units is not None else None,
             "agent": dict(self._version) if self._version else None,
             "battery": dict(self._battery) if self._battery else None,
             "proximity": list(ir[0][:8]) if ir is not None else None,
-            "ground": list(ir[0][8:]) if ir is not None else None,
+            "ground": list(ir[0][8:]) if ir is not None and len(ir[0]) > IR_RING_COUNT else None,
             "ultrasonic_mm": list(us[0]) if us is not None else None,
             "calibration": dict(self.calibration) if self.calibration else None,
             "pose_known": self._pose_known,
@@ -474,13 +579,16 @@ class Khepera4Backend(PollingBackend):
             return (self._ir[0][:8], self._ir[1]) if self._ir is not None else None
 
     def ground(self) -> tuple[int, ...] | None:
-        """The newest ground IR reading (4 values, 0..1023), or None."""
+        """The newest ground IR reading (4 values, 0..1023), or None (also with revision 1,
+        which reads the ring only)."""
         with self._lock:
-            return self._ir[0][8:] if self._ir is not None else None
+            ir = self._ir
+        return ir[0][8:] if ir is not None and len(ir[0]) > IR_RING_COUNT else None
 
     def ultrasonic_reading(self) -> tuple[tuple[float | None, ...], float] | None:
         """(5 ranges in mm, None where nothing is in range, wall-clock stamp in s) of the newest
-        ultrasonic reading (left 90, left 45, front, right 45, right 90 degrees), or None."""
+        ultrasonic reading (left 90, left 45, front, right 45, right 90 degrees), or None (always
+        with a revision-1 agent: revision 1 has no ultrasonic command)."""
         with self._lock:
             return self._us
 
@@ -537,7 +645,10 @@ class Khepera4Backend(PollingBackend):
         return tuple(out)
 
     def _aux(self, t: Transport) -> None:
-        if not self.stream:
+        if self._wire == "rev1":
+            self._aux_rev1(t)
+            return
+        if not self._streaming:
             try:
                 ir = ir_values(parse_reply(t.request(encode_command("N")), "n"))
                 with self._lock:
@@ -560,6 +671,21 @@ class Khepera4Backend(PollingBackend):
         if battery:
             with self._lock:
                 self._battery = battery
+
+    def _aux_rev1(self, t: Transport) -> None:
+        """Revision 1: ``N`` (8 ring values) and ``V`` (``v,mV,percent,charging``); no ultrasonic."""
+        try:
+            ring = parse_reply(t.request(encode_command("N", dialect="rev1")), "n", "rev1")
+            with self._lock:
+                self._ir = (ir_values(ring, IR_RING_COUNT), self.clock.time())
+        except AgentError:
+            pass
+        try:
+            mv, percent, charging = parse_reply(t.request(encode_command("V", dialect="rev1")), "v", "rev1")
+        except AgentError:
+            return
+        with self._lock:
+            self._battery = {"voltage_mv": mv, "percent": percent, "charging": bool(charging)}
 
     def _integrate(self, left: int, right: int, t_enc: float, speeds: tuple[float, float] | None,
                    w_enc: float | None = None) -> RobotState:

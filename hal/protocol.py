@@ -1,18 +1,24 @@
-"""The Khepera IV line protocol, both dialects: pure encoding and parsing, no I/O.
+"""The Khepera IV line protocol, its three dialects: pure encoding and parsing, no I/O.
 
-Two dialects share one wire format (docs/agent-protocol.md is the reference):
+Three dialects share one wire format (docs/agent-protocol.md is the reference):
 
 - ``agent``: revision 2, what our C agent ``khepera-agent`` (agent/) and
   ``sim_robot --protocol-port`` speak: K-Team's stock letters ``B D E G I M N R V`` with the stock
   replies, plus the extensions ``C`` (claim), ``Q`` (set the encoders), ``W`` (streaming) and
   ``Y`` (hello, after which errors carry a reason: ``$,<reason>``);
 - ``kh4server``: K-Team's stock serial command server (libkhepera templates), exactly: the
-  stock letters only, every error ``$``, no deadman, no ownership.
+  stock letters only, every error ``$``, no deadman, no ownership;
+- ``rev1``: revision 1, our first protocol, still spoken by ``khepera-agent --protocol 1`` and
+  ``sim_robot --protocol rev1`` for the controllers written for it: ``B C D E G H N V``,
+  encoders on ``H``, ``G,l,r`` sets them, ``N`` gives the 8 ring IR values, ``V`` the battery in
+  one reply, ``z,<reason>`` errors, every line ends in ``\\n``; ownership and the deadman as in
+  revision 2, no streaming, no ultrasonic. Every function below takes ``dialect="rev1"`` for it.
 
 Shape of a line: one ASCII letter, then zero or more comma-separated signed decimal integers.
-Commands are upper-case letters, replies the same letter in lower case and end in ``\\r\\n``;
-an error reply is ``$`` (``$,<reason>`` after ``Y``); stream lines start with ``@``. The one
-non-integer field is the version letter of the ``b`` reply (``b,E,2``).
+Commands are upper-case letters, replies the same letter in lower case and end in ``\\r\\n``
+(``\\n`` in revision 1); an error reply is ``$`` (``$,<reason>`` after ``Y``; ``z,<reason>`` in
+revision 1); stream lines start with ``@``. The one non-integer field is the version letter of
+the revision-2 and stock ``b`` reply (``b,E,2``).
 
 Figures (libkhepera ``kb_khepera4.h``): ``KH4_PULSE_TO_MM`` 0.006781 mm per encoder pulse,
 ``KH4_SPEED_TO_MM_S`` 0.6781 mm/s per speed unit (pulses per 10 ms, ``KH4_TIME_BTWN``),
@@ -35,6 +41,7 @@ __all__ = [
     "ARG_COUNTS",
     "BAUD_RATE",
     "DEADMAN_S",
+    "DEADMAN_DIALECTS",
     "DEFAULT_TCP_PORT",
     "DIALECTS",
     "ERROR_REASONS",
@@ -51,6 +58,11 @@ __all__ = [
     "PROTOCOL_VERSION",
     "PULSE_TO_MM",
     "REPLY_COUNTS",
+    "REV1_ARG_COUNTS",
+    "REV1_ERROR",
+    "REV1_ERROR_REASONS",
+    "REV1_REPLY_COUNTS",
+    "REV1_VERSION",
     "SPEED_UNIT_MM_S",
     "STOCK_LETTERS",
     "STREAM_COUNTS",
@@ -69,6 +81,7 @@ __all__ = [
     "error_reason",
     "firmware_byte",
     "ir_values",
+    "is_rev1_error",
     "mm_s_to_units",
     "mm_to_pulses",
     "parse_command",
@@ -106,8 +119,11 @@ INT32_MAX = 2**31 - 1
 #: first character of an error reply
 AGENT_ERROR = "$"
 
-#: the dialects a server or the backend may speak
-DIALECTS = ("agent", "kh4server")
+#: the dialects a server or the backend may speak: revision 2 of our agent, K-Team's stock server,
+#: revision 1 of our agent
+DIALECTS = ("agent", "kh4server", "rev1")
+#: the dialects whose robot side has an owner and a deadman (the stock server has neither)
+DEADMAN_DIALECTS = frozenset({"agent", "rev1"})
 #: the stock kh4server letters this project uses (both dialects)
 STOCK_LETTERS = frozenset("BDEGIMNRV")
 #: our agent's extensions, on letters the stock server does not use
@@ -139,6 +155,15 @@ NOT_OWNER = "not_owner"
 BATTERY_FIELDS = ("voltage_mv", "current_ma", "average_current_ma", "capacity_mah", "temperature_c",
                   "percent", "charging", "status")
 
+#: revision 1 (docs/agent-protocol.md, "Revision 1"): its number (first field of ``b``), its
+#: commands and their argument counts, its replies and their field counts, its error letter and
+#: reasons. ``V`` -> ``v,mV,percent,charging``; ``B`` -> ``b,1,firmware_byte`` (-1: no board)
+REV1_VERSION = 1
+REV1_ARG_COUNTS: dict[str, int] = {"B": 0, "C": 0, "D": 2, "E": 0, "G": 2, "H": 0, "N": 0, "V": 0}
+REV1_REPLY_COUNTS: dict[str, int] = {"b": 2, "c": 0, "d": 0, "e": 2, "g": 0, "h": 2, "n": IR_RING_COUNT, "v": 3}
+REV1_ERROR = "z"
+REV1_ERROR_REASONS = ("unknown_command", "bad_args", "line_too_long", "hw_error", "not_owner")
+
 _DIGITS = frozenset(b"0123456789")
 _MAX_INT_CHARS = 11  # sign + 10 digits covers int32
 
@@ -148,7 +173,8 @@ class ProtocolError(HalError):
 
 
 class AgentError(ProtocolError):
-    """The robot answered ``$`` (``$,<reason>``): it refused the command."""
+    """The robot answered ``$`` (``$,<reason>``; ``z,<reason>`` in revision 1): it refused the
+    command."""
 
     def __init__(self, reason: str) -> None:
         super().__init__(f"agent error: {reason}")
@@ -233,17 +259,30 @@ def _line(parts: list[str], end: str) -> bytes:
     return line
 
 
-def _count_ok(letter: str, n: int) -> bool:
-    want = ARG_COUNTS[letter]
+def _check_dialect(dialect: str) -> bool:
+    """True for revision 1; raises for a dialect this module does not know."""
+    if dialect not in DIALECTS:
+        raise ProtocolError(f"unknown dialect {dialect!r} (one of {', '.join(DIALECTS)})")
+    return dialect == "rev1"
+
+
+def _arg_counts(dialect: str) -> dict[str, int | tuple[int, ...]]:
+    return REV1_ARG_COUNTS if _check_dialect(dialect) else ARG_COUNTS  # type: ignore[return-value]
+
+
+def _count_ok(letter: str, n: int, dialect: str = "agent") -> bool:
+    want = _arg_counts(dialect)[letter]
     return n in want if isinstance(want, tuple) else n == want
 
 
-def encode_command(letter: str, *args: int) -> bytes:
-    """A command line, ``\\n``-terminated, e.g. ``encode_command("R") == b"R\\n"``."""
-    if letter not in ARG_COUNTS:
+def encode_command(letter: str, *args: int, dialect: str = "agent") -> bytes:
+    """A command line, ``\\n``-terminated, e.g. ``encode_command("R") == b"R\\n"``,
+    ``encode_command("H", dialect="rev1") == b"H\\n"``."""
+    counts = _arg_counts(dialect)
+    if letter not in counts:
         raise ProtocolError(f"unknown command {letter!r}")
-    if not _count_ok(letter, len(args)):
-        raise ProtocolError(f"command {letter} takes {ARG_COUNTS[letter]} arguments")
+    if not _count_ok(letter, len(args), dialect):
+        raise ProtocolError(f"command {letter} takes {counts[letter]} arguments")
     return _line([letter, *_fields(args)], "\n")
 
 
@@ -258,18 +297,28 @@ def encode_claim() -> bytes:
     return encode_command("C")
 
 
-def encode_set_counters(l_pulses: int = 0, r_pulses: int = 0) -> bytes:
-    """``Q,l,r``: set the encoder counters (agent extension; ``I`` resets them on both dialects)."""
-    return encode_command("Q", _as_int(l_pulses), _as_int(r_pulses))
+def encode_set_counters(l_pulses: int = 0, r_pulses: int = 0, dialect: str = "agent") -> bytes:
+    """``Q,l,r``: set the encoder counters (agent extension; ``I`` resets them on revision 2 and
+    the stock server); ``G,l,r`` in revision 1."""
+    letter = "G" if _check_dialect(dialect) else "Q"
+    return encode_command(letter, _as_int(l_pulses), _as_int(r_pulses), dialect=dialect)
 
 
-def encode_reply(letter: str, *values: int) -> bytes:
+def _reply_counts(dialect: str) -> dict[str, int]:
+    return REV1_REPLY_COUNTS if _check_dialect(dialect) else REPLY_COUNTS
+
+
+def encode_reply(letter: str, *values: int, dialect: str = "agent") -> bytes:
     """A reply line, ``\\r\\n``-terminated: ``encode_reply("r", 10, 12) == b"r,10,12\\r\\n"``;
-    ``encode_reply("b", 0x42) == b"b,E,2\\r\\n"`` (the firmware byte)."""
-    if letter not in REPLY_COUNTS:
+    ``encode_reply("b", 0x42) == b"b,E,2\\r\\n"`` (the firmware byte). Revision 1: ``\\n``-terminated,
+    ``encode_reply("b", 1, 66, dialect="rev1") == b"b,1,66\\n"``."""
+    counts = _reply_counts(dialect)
+    if letter not in counts:
         raise ProtocolError(f"unknown reply {letter!r}")
-    if len(values) != REPLY_COUNTS[letter]:
-        raise ProtocolError(f"reply {letter} has {REPLY_COUNTS[letter]} fields")
+    if len(values) != counts[letter]:
+        raise ProtocolError(f"reply {letter} has {counts[letter]} fields")
+    if dialect == "rev1":
+        return _line([letter, *_fields(values)], "\n")
     if letter == "b":
         byte = values[0]
         if isinstance(byte, bool) or not isinstance(byte, int) or not 0 <= byte <= 0xFF:
@@ -287,12 +336,15 @@ def encode_stream(kind: str, t_ms: int, *values: int) -> bytes:
     return _line(["@" + kind, *_fields((t_ms, *values))], "\r\n")
 
 
-def encode_error(reason: str | None = None) -> bytes:
-    """``$`` (stock), or ``$,<reason>`` (after ``Y``); the reason is reduced to ``[a-z0-9_]`` and
-    32 characters."""
-    if reason is None:
+def encode_error(reason: str | None = None, dialect: str = "agent") -> bytes:
+    """``$`` (stock), or ``$,<reason>`` (after ``Y``); revision 1: ``z,<reason>\\n`` (always a
+    reason). The reason is reduced to ``[a-z0-9_]`` and 32 characters."""
+    rev1 = _check_dialect(dialect)
+    if reason is None and not rev1:
         return b"$\r\n"
-    clean = "".join(c if (c.isascii() and (c.isalnum() or c == "_")) else "_" for c in reason.lower())
+    clean = "".join(c if (c.isascii() and (c.isalnum() or c == "_")) else "_" for c in (reason or "").lower())
+    if rev1:
+        return f"{REV1_ERROR},{clean[:32] or 'error'}\n".encode("ascii")
     return f"$,{clean[:32] or 'error'}\r\n".encode("ascii")
 
 
@@ -346,25 +398,28 @@ def _split(line: bytes) -> tuple[str, list[bytes]]:
     return head.decode("ascii"), rest[1:].split(b",")
 
 
-def parse_reply(line: bytes, expect: str) -> tuple[int, ...]:
+def parse_reply(line: bytes, expect: str, dialect: str = "agent") -> tuple[int, ...]:
     """Check a reply line against the expected letter and return its integer fields.
 
     ``expect`` is the reply letter (``"r"``) or the command letter (``"R"``). ``b`` returns
-    ``(firmware_byte,)``. A ``$`` / ``$,<reason>`` reply raises :class:`AgentError` (reason
+    ``(firmware_byte,)`` (revision 1: ``(protocol_revision, firmware_byte)``). A ``$`` /
+    ``$,<reason>`` reply (revision 1: ``z,<reason>``) raises :class:`AgentError` (reason
     ``"error"`` for a bare ``$``); anything malformed (wrong letter, truncated, non-integer or
     out-of-range field, wrong field count, oversized line, a stream line) raises
     :class:`ProtocolError`.
     """
+    rev1 = _check_dialect(dialect)
+    counts = _reply_counts(dialect)
     want = str(expect).lower()
-    if want not in REPLY_COUNTS:
+    if want not in counts:
         raise ProtocolError(f"no such reply letter {expect!r}")
     letter, fields = _split(line)
-    if letter == AGENT_ERROR:
+    if letter == (REV1_ERROR if rev1 else AGENT_ERROR):
         reason = b",".join(fields).decode("ascii", "replace")[:32] if fields else "error"
         raise AgentError(reason)
     if letter != want:
         raise ProtocolError(f"expected reply {want!r}, got {letter!r}")
-    if want == "b":
+    if want == "b" and not rev1:
         if len(fields) != 2 or len(fields[0]) != 1 or not b"A"[0] <= fields[0][0] <= b"P"[0]:
             raise ProtocolError(f"bad revision reply {bytes(line)[:32]!r}")
         rev = _parse_int(fields[1])
@@ -372,9 +427,15 @@ def parse_reply(line: bytes, expect: str) -> tuple[int, ...]:
             raise ProtocolError(f"bad revision number {rev}")
         return (firmware_byte(fields[0].decode("ascii"), rev),)
     values = tuple(_parse_int(f) for f in fields)
-    if len(values) != REPLY_COUNTS[want]:
-        raise ProtocolError(f"reply {want!r} needs {REPLY_COUNTS[want]} fields, got {len(values)}")
+    if len(values) != counts[want]:
+        raise ProtocolError(f"reply {want!r} needs {counts[want]} fields, got {len(values)}")
     return values
+
+
+def is_rev1_error(line: bytes) -> bool:
+    """Whether a reply line is a revision-1 error (``z,<reason>``): what a revision-1 agent
+    answers to the revision-2 hello ``Y``."""
+    return isinstance(line, (bytes, bytearray)) and bytes(line[:2]) == b"z,"
 
 
 def parse_hello(line: bytes) -> tuple[int, int, int]:
@@ -402,10 +463,21 @@ def parse_command(line: bytes, dialect: str = "agent") -> tuple[str, tuple[int, 
 
     Raises :class:`ProtocolError` for unknown letters (``unsupported`` for the stock letters
     this project does not serve; with ``dialect="kh4server"`` the extensions ``C Q W Y`` are
-    unknown), wrong argument counts, non-integer or out-of-range arguments, empty and oversized
-    lines. The reason to send back is :func:`error_reason` of the exception.
+    unknown; with ``dialect="rev1"`` every letter but ``B C D E G H N V`` is unknown), wrong
+    argument counts, non-integer or out-of-range arguments, empty and oversized lines. The
+    reason to send back is :func:`error_reason` of the exception (with the same dialect).
     """
     letter, fields = _split(line)
+    if _check_dialect(dialect):
+        if letter not in REV1_ARG_COUNTS:
+            raise _CommandError("unknown_command", f"unknown command {letter!r}")
+        try:
+            args = tuple(_parse_int(f) for f in fields)
+        except ProtocolError as exc:
+            raise _CommandError("bad_args", str(exc)) from exc
+        if len(args) != REV1_ARG_COUNTS[letter]:
+            raise _CommandError("bad_args", f"{letter} takes {REV1_ARG_COUNTS[letter]} arguments, got {len(args)}")
+        return letter, args
     if letter in UNSUPPORTED_LETTERS:
         raise _CommandError("unsupported", f"command {letter!r} is not served")
     known = AGENT_LETTERS if dialect == "agent" else STOCK_LETTERS
@@ -420,9 +492,15 @@ def parse_command(line: bytes, dialect: str = "agent") -> tuple[str, tuple[int, 
     return letter, args
 
 
-def error_reason(exc: ProtocolError) -> str:
-    """The ``$,<reason>`` token an agent answers for a command that failed to parse."""
+def error_reason(exc: ProtocolError, dialect: str = "agent") -> str:
+    """The ``$,<reason>`` (revision 1: ``z,<reason>``) token an agent answers for a command that
+    failed to parse. Revision 1 has no ``unsupported`` (it is ``unknown_command``) and no
+    ``empty_line`` (``bad_args``)."""
     reason = getattr(exc, "reason", None)
+    if _check_dialect(dialect):
+        if reason == "unsupported":
+            return "unknown_command"
+        return reason if reason in REV1_ERROR_REASONS else "bad_args"
     return reason if reason in ERROR_REASONS else "bad_args"
 
 
@@ -498,10 +576,11 @@ class LineAssembler:
         return len(self._buf)
 
 
-def ir_values(values: Sequence[int]) -> tuple[int, ...]:
-    """Clamp IR readings to 0..IR_MAX and check there are IR_COUNT (8 ring + 4 ground) of them."""
-    if len(values) != IR_COUNT:
-        raise ProtocolError(f"{IR_COUNT} IR values expected, got {len(values)}")
+def ir_values(values: Sequence[int], count: int = IR_COUNT) -> tuple[int, ...]:
+    """Clamp IR readings to 0..IR_MAX and check there are ``count`` of them (IR_COUNT: 8 ring +
+    4 ground; IR_RING_COUNT for revision 1's ``N``)."""
+    if len(values) != count:
+        raise ProtocolError(f"{count} IR values expected, got {len(values)}")
     return tuple(max(0, min(IR_MAX, int(v))) for v in values)
 
 

@@ -106,9 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rate of the truth on {prefix}/sim/world (default 25)")
     p.add_argument("--protocol-port", type=_port, default=0, metavar="PORT",
                    help="also serve the robot's TCP line protocol on this port (0 = off)")
-    p.add_argument("--protocol", choices=("agent", "kh4server"), default="agent",
+    p.add_argument("--protocol", choices=("agent", "kh4server", "rev1"), default="agent",
                    help="dialect of the line-protocol server: agent (our agent's revision 2, default: deadman, "
-                   "ownership, streaming) or kh4server (K-Team's stock server: no deadman, no ownership)")
+                   "ownership, streaming), kh4server (K-Team's stock server: no deadman, no ownership) or rev1 "
+                   "(our agent's revision 1: deadman, ownership, no streaming, no ultrasonic)")
     p.add_argument("--protocol-host", default="127.0.0.1", metavar="HOST",
                    help="address of the line-protocol server (default 127.0.0.1)")
     p.add_argument("--zenoh-odom", action="store_true",

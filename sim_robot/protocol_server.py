@@ -1,11 +1,14 @@
-"""The Khepera IV line protocol served over TCP for the simulator, in both dialects.
+"""The Khepera IV line protocol served over TCP for the simulator, in its three dialects.
 
 ``python -m sim_robot --protocol-port PORT`` starts this next to the Zenoh interface, so the
 real robot's backend (``hal.khepera4``) is tested end to end against the simulated robot.
 ``--protocol agent`` (default) serves revision 2, the protocol of our C agent
 (docs/agent-protocol.md); ``--protocol kh4server`` serves K-Team's stock kh4server: the stock
-letters only, every error ``$``, **no deadman and no ownership**, as the real one. Parsing and
-encoding come from :mod:`hal.protocol` (the same code the backend uses).
+letters only, every error ``$``, **no deadman and no ownership**, as the real one;
+``--protocol rev1`` serves revision 1, our first protocol (``H`` encoders, ``G,l,r`` sets them,
+8 IR values, ``z,<reason>`` errors, ``\\n`` endings; ownership, the deadman, no streaming), for
+the controllers written for it. Parsing and encoding come from :mod:`hal.protocol` (the same
+code the backend uses).
 
 One implementation of the robot side of the protocol for the simulator and the tests:
 :func:`answer` turns one parsed command into its reply for any *board* (the simulator, or the
@@ -28,6 +31,9 @@ Behaviour of the real agent it reproduces (revision 2):
 - speeds clamped to +-``MAX_SPEED_UNITS``, 32-bit wrapping encoder counters, ``$`` errors
   (``$,<reason>`` after ``Y``), lines longer than ``MAX_LINE`` refused.
 
+Revision 1 differs as docs/agent-protocol.md, "Revision 1", says: only ``D`` needs the
+ownership (``z,not_owner``), ``C`` claims, a line ends with ``\\n`` only.
+
 The simulator (thread-safe) is used through ``set_speed_units(l, r, now)``,
 ``wheel_speed_units()``, ``encoders()``, ``set_encoders(l, r)``, ``proximity()`` (8 ring values)
 and ``ultrasonic()`` (5 ranges, mm or None).
@@ -43,11 +49,16 @@ import time
 from typing import Any, Callable
 
 from hal.protocol import (
+    DEADMAN_DIALECTS,
     DEADMAN_S,
+    DIALECTS,
     IR_GROUND_COUNT,
+    IR_MAX,
+    IR_RING_COUNT,
     MAX_SPEED_UNITS,
     NOT_OWNER,
     PROTOCOL_VERSION,
+    REV1_VERSION,
     LineAssembler,
     ProtocolError,
     encode_error,
@@ -68,8 +79,9 @@ log = logging.getLogger(__name__)
 SIM_FIRMWARE = 0x42
 #: the ground IR sensors of the simulator see a plain grey floor
 SIM_GROUND = 900
-#: the commands that change the robot: owner only (revision 2)
+#: the commands that change the robot: owner only (revision 2; revision 1: ``D`` only)
 OWNER_LETTERS = frozenset("DIQM")
+REV1_OWNER_LETTERS = frozenset("D")
 #: faults :meth:`Faults.inject` knows
 FAULT_KINDS = ("noise", "wrong_letter", "nonint", "oversized", "silent_once", "drop")
 
@@ -94,6 +106,8 @@ def answer(board: Any, letter: str, args: tuple[int, ...], *, now: float, dialec
     agent in brackets). ``board`` has ``set_speed_units(l, r, now)``, ``wheel_speed_units()``,
     ``encoders()``, ``set_encoders(l, r)``, ``proximity()`` (8 or 12 values), ``ultrasonic()``
     (5 mm ranges or None) and optionally ``firmware`` (byte). Raises on a board failure."""
+    if dialect == "rev1":
+        return _answer_rev1(board, letter, args, now=now, battery=battery)
     if letter == "D":  # kh4_set_speed
         lo, hi = -MAX_SPEED_UNITS, MAX_SPEED_UNITS
         board.set_speed_units(max(lo, min(hi, args[0])), max(lo, min(hi, args[1])), now)
@@ -129,6 +143,36 @@ def answer(board: Any, letter: str, args: tuple[int, ...], *, now: float, dialec
         return encode_reply("b", int(getattr(board, "firmware", SIM_FIRMWARE)))
     if letter == "C":
         return encode_reply("c")
+    raise ProtocolError(f"no reply for {letter}")  # pragma: no cover - callers filter
+
+
+def _answer_rev1(board: Any, letter: str, args: tuple[int, ...], *, now: float,
+                 battery: dict[int, int | float] | None) -> bytes:
+    """Revision 1's replies (``\\n`` endings): ``H`` encoders, ``G,l,r`` sets them, ``N`` the 8
+    ring values, ``V`` -> ``v,mV,percent,charging``, ``B`` -> ``b,1,firmware``."""
+    if letter == "D":
+        lo, hi = -MAX_SPEED_UNITS, MAX_SPEED_UNITS
+        board.set_speed_units(max(lo, min(hi, args[0])), max(lo, min(hi, args[1])), now)
+        return encode_reply("d", dialect="rev1")
+    if letter == "E":
+        el, er = board.wheel_speed_units()
+        return encode_reply("e", int(el), int(er), dialect="rev1")
+    if letter == "H":
+        left, right = board.encoders()
+        return encode_reply("h", wrap_int32(int(left)), wrap_int32(int(right)), dialect="rev1")
+    if letter == "G":
+        board.set_encoders(args[0], args[1])
+        return encode_reply("g", dialect="rev1")
+    if letter == "N":
+        ring = list(board.proximity())[:IR_RING_COUNT]  # the ring only: revision 1 has no ground values
+        return encode_reply("n", *(max(0, min(IR_MAX, int(v))) for v in ring), dialect="rev1")
+    if letter == "V":
+        b = battery or DEFAULT_BATTERY
+        return encode_reply("v", int(b.get(0, 0)), int(b.get(5, 0)), int(b.get(6, 0)), dialect="rev1")
+    if letter == "B":
+        return encode_reply("b", REV1_VERSION, int(getattr(board, "firmware", SIM_FIRMWARE)), dialect="rev1")
+    if letter == "C":
+        return encode_reply("c", dialect="rev1")
     raise ProtocolError(f"no reply for {letter}")  # pragma: no cover - callers filter
 
 
@@ -184,7 +228,7 @@ class Faults:
 
 
 class Session:
-    """One connection's state and rules (revision 2 or the stock dialect).
+    """One connection's state and rules (revision 2, the stock dialect or revision 1).
 
     ``arbiter``: ``request(ident, now, takeover=False) -> (accepted, previous)``,
     ``touch(ident, now)``, ``is_owner(ident)``, ``release(ident) -> bool`` (as
@@ -214,11 +258,14 @@ class Session:
         self.t0 = clock()
 
     def error(self, reason: str) -> bytes:
+        if self.dialect == "rev1":
+            return encode_error(reason, "rev1")
         return encode_error(reason if self.extended and self.dialect == "agent" else None)
 
     def _permit(self, letter: str, now: float) -> bytes | None:
-        """The ownership rule (agent dialect): None when the command may go on, else the reply."""
-        if self.dialect != "agent":
+        """The ownership rule (our agent's dialects): None when the command may go on, else the
+        reply."""
+        if self.dialect not in DEADMAN_DIALECTS:
             return None
         if letter == "C":
             _, previous = self.arbiter.request(self.ident, now, takeover=True)
@@ -228,7 +275,7 @@ class Session:
                 if self._on_takeover:
                     self._on_takeover(previous)
             return None
-        if letter in OWNER_LETTERS:
+        if letter in (REV1_OWNER_LETTERS if self.dialect == "rev1" else OWNER_LETTERS):
             accepted, previous = self.arbiter.request(self.ident, now)
             if not accepted and self._owner_hung_up is not None and self._owner_hung_up(previous):
                 accepted, previous = self.arbiter.request(self.ident, now)
@@ -245,11 +292,11 @@ class Session:
     def handle_line(self, item: bytes | ProtocolError) -> tuple[bytes | None, bool, str | None]:
         """(reply or None, was a valid command, fault applied) for one line."""
         if isinstance(item, ProtocolError):
-            return self.error(error_reason(item)), False, None
+            return self.error(error_reason(item, self.dialect)), False, None
         try:
             letter, args = parse_command(item, self.dialect)
         except ProtocolError as exc:
-            return self.error(error_reason(exc)), False, None
+            return self.error(error_reason(exc, self.dialect)), False, None
         fault = None
         if self.faults is not None:
             if self.faults.silent:
@@ -340,8 +387,8 @@ class ProtocolServer:
     ) -> None:
         from sim_robot.sim import Arbiter
 
-        if dialect not in ("agent", "kh4server"):
-            raise ValueError(f"dialect must be 'agent' or 'kh4server', got {dialect!r}")
+        if dialect not in DIALECTS:
+            raise ValueError(f"dialect must be one of {', '.join(DIALECTS)}, got {dialect!r}")
         self.simulator = simulator
         self.dialect = dialect
         self.deadman_s = float(deadman_s)
@@ -451,9 +498,9 @@ class ProtocolServer:
             t.start()
 
     def _release(self, client: "_Client") -> None:
-        """A client left: stop the wheels and free the ownership if it was the owner (agent
-        dialect; the stock server keeps the wheels turning)."""
-        if self.dialect == "agent" and self.arbiter.release(client.ident):
+        """A client left: stop the wheels and free the ownership if it was the owner (our agent's
+        dialects; the stock server keeps the wheels turning)."""
+        if self.dialect in DEADMAN_DIALECTS and self.arbiter.release(client.ident):
             self._stop_wheels()
         with self._lock:
             if client in self._clients:
@@ -533,10 +580,10 @@ class _Client:
         server = self.server
         conn = self.conn
         session = server.session(self.ident)
-        lines = LineAssembler(cr_ends=True)
+        lines = LineAssembler(cr_ends=server.dialect != "rev1")  # revision 1: lines end with LF
         last_cmd = server._clock()
         armed = False
-        agent = server.dialect == "agent"
+        agent = server.dialect in DEADMAN_DIALECTS
         try:
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conn.settimeout(1.0)  # bound on sendall to a client that does not read
@@ -589,7 +636,8 @@ def serve_in_thread(simulator: Any, host: str = "127.0.0.1", port: int = 0, **kw
     """Serve the agent protocol for ``simulator`` on ``host:port`` (0: a free port) in threads.
 
     Returns the started :class:`ProtocolServer`; ``.port`` is the bound port, ``.close()``
-    stops it. Keyword options: ``dialect`` (``"agent"``, revision 2, or ``"kh4server"``),
+    stops it. Keyword options: ``dialect`` (``"agent"``, revision 2, ``"kh4server"`` or
+    ``"rev1"``),
     ``deadman_s`` (0.25), ``poll_s`` (0.01), ``battery`` (``{k: value}`` of ``V,k``), ``faults``
     (a :class:`Faults`), ``clock`` (the ``now`` passed to ``set_command``), ``arbiter``
     (a :class:`sim_robot.sim.Arbiter` shared with the Zenoh side; default: its own).

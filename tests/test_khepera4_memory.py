@@ -29,6 +29,7 @@ class Rig:
         self.clock = ManualClock(start_s=100.0)
         self.agent = FakeAgent(clock=self.clock, **(agent_kw or {}))
         kw.setdefault("odom_hz", 50.0)
+        kw.setdefault("stream", False)  # a memory connection only answers requests: nothing is pushed
         self.backend = Khepera4Backend(self.agent.memory_transport(), clock=self.clock, threaded=False, **kw)
 
     def run(self, seconds: float, write: WheelCommand | None = None, every_s: float = 0.02) -> None:

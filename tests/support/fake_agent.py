@@ -8,7 +8,8 @@ speed at once, the encoder counters integrate it in real time, 1 speed unit = 1 
 a real TCP socket, a pty (the serial path) and memory (:meth:`FakeAgent.memory_transport`, a
 :class:`hal.transport.MemoryTransport`; with ``clock``, a :class:`nav.clock.ManualClock`, the
 robot moves only when the clock does, and a memory connection's deadman is checked when it next
-speaks). ``dialect="kh4server"`` serves K-Team's stock server (no deadman, no ownership).
+speaks). ``dialect="kh4server"`` serves K-Team's stock server (no deadman, no ownership),
+``dialect="rev1"`` revision 1 (``H``, ``G,l,r``, 8 IR values, ``z,...`` errors, LF endings).
 
 Misbehaviour: ``drop()`` the connections, ``stop()`` listening and ``start()`` again on the
 same port, ``inject("noise" | "wrong_letter" | "nonint" | "oversized" | "silent_once" | "drop",
@@ -25,6 +26,7 @@ import time
 import tty
 
 from hal.protocol import (
+    DEADMAN_DIALECTS,
     DEADMAN_S,
     PULSE_TO_MM,
     SPEED_UNIT_MM_S,
@@ -276,12 +278,12 @@ class FakeAgent:
             except ProtocolError:
                 pass
         reply, valid, fault = session.handle_line(item)
-        if valid and self.dialect == "agent":
+        if valid and self.dialect in DEADMAN_DIALECTS:
             self.arbiter.touch(session.ident, self._now())
         return reply, valid, fault
 
     def _check_deadman(self, session: Session, last_cmd: float | None) -> float | None:
-        if self.dialect == "agent" and last_cmd is not None and self._now() - last_cmd > self.deadman_s:
+        if self.dialect in DEADMAN_DIALECTS and last_cmd is not None and self._now() - last_cmd > self.deadman_s:
             if self.arbiter.is_owner(session.ident) or self.arbiter.owner() is None:
                 self.deadman_trips += 1
                 self.set_units(0, 0)
@@ -290,7 +292,7 @@ class FakeAgent:
 
     def _serve(self, fd: int, recv, send, alive) -> None:
         session = self.session()
-        lines = LineAssembler(cr_ends=True)
+        lines = LineAssembler(cr_ends=self.dialect != "rev1")
         last_cmd: float | None = None
         while alive() and not self._closed.is_set():
             try:
@@ -363,7 +365,7 @@ class FakeAgent:
     def _release(self, ident: str) -> None:
         """A connection closed: stop the wheels if it owned them (or nobody did); the stock
         server keeps them turning."""
-        if self.dialect != "agent":
+        if self.dialect not in DEADMAN_DIALECTS:
             return
         owner = self.arbiter.owner()
         if self.arbiter.release(ident) or owner is None:
@@ -399,7 +401,7 @@ class _MemoryConnection:
     def __init__(self, agent: FakeAgent) -> None:
         self.agent = agent
         self.session = agent.session()
-        self.lines = LineAssembler(cr_ends=True)
+        self.lines = LineAssembler(cr_ends=agent.dialect != "rev1")
         self.dropped = False
         self.closed = False
         self.last_cmd: float | None = None

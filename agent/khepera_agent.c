@@ -1,10 +1,12 @@
-/* khepera-agent - the robot side of the Khepera IV link (protocol revision 2).
+/* khepera-agent - the robot side of the Khepera IV link (protocol revision 2, or 1).
  *
  * A superset of K-Team's stock kh4server command set (same letters and replies where they
  * overlap), over TCP and/or a serial port, with the safety this project needs: a deadman
  * (wheels to zero when the owner is silent for --deadman-ms, or its connection closes), one
  * controller at a time with takeover, encoder set, and a streaming mode.
- * The protocol is documented in docs/khepera4-protocol.md, section "Revision 2".
+ * With --protocol 1 it speaks revision 1 instead (our first protocol, for the controllers
+ * written for it): the same safety, other letters, no streaming (section "revision 1" below).
+ * The protocol is documented in docs/agent-protocol.md.
  *
  * Written for this project against libkhepera's documented API (kb_khepera4.h); builds against
  * the real library (make cross) or the host fake in agent/fake (make).
@@ -31,8 +33,8 @@
 #include <time.h>
 #include <unistd.h>
 
-#define AG_PROTOCOL_REVISION 2
-#define AG_VERSION "2.0"
+#define AG_PROTOCOL_REVISION 2 /* the default; --protocol 1 serves revision 1 */
+#define AG_VERSION "2.1"
 #define AG_MAX_LINE 128 /* bytes, terminator included */
 #define AG_MAX_ARGS 16
 #define AG_MAX_CONN 8    /* simultaneous connections (serial included) */
@@ -55,7 +57,8 @@ static struct {
   long deadman_ms;
   int us_mask;
   int verbose;
-} opt = {50007, "127.0.0.1", 1, NULL, 115200, 250, 31, 0};
+  int protocol; /* 2, or 1 (--protocol 1) */
+} opt = {50007, "127.0.0.1", 1, NULL, 115200, 250, 31, 0, AG_PROTOCOL_REVISION};
 
 static volatile sig_atomic_t quit_signal = 0;
 
@@ -160,8 +163,8 @@ static void conn_flush(struct conn *c) {
   }
 }
 
-/* Queue one line (the "\r\n" is added). A reply that does not fit dooms the connection (the
- * peer does not read); a stream line that does not fit is dropped. */
+/* Queue one line (the "\r\n" is added; "\n" in revision 1). A reply that does not fit dooms the
+ * connection (the peer does not read); a stream line that does not fit is dropped. */
 static void conn_send(struct conn *c, int is_stream, const char *fmt, ...) {
   char line[512];
   va_list ap;
@@ -171,7 +174,7 @@ static void conn_send(struct conn *c, int is_stream, const char *fmt, ...) {
   va_end(ap);
   if (n < 0) return;
   if ((size_t)n > sizeof line - 3) n = (int)(sizeof line - 3);
-  line[n++] = '\r';
+  if (opt.protocol != 1) line[n++] = '\r';
   line[n++] = '\n';
   if (c->outlen + (size_t)n > AG_OUT_CAP) {
     if (is_stream) {
@@ -186,7 +189,9 @@ static void conn_send(struct conn *c, int is_stream, const char *fmt, ...) {
 }
 
 static void reply_error(struct conn *c, const char *reason) {
-  if (c->extended)
+  if (opt.protocol == 1)
+    conn_send(c, 0, "z,%s", reason);
+  else if (c->extended)
     conn_send(c, 0, "$,%s", reason);
   else
     conn_send(c, 0, "$");
@@ -279,6 +284,52 @@ static void stream_configure(struct conn *c, long odo, long ir, long us, int64_t
 
 static int valid_period(long p) { return p == 0 || (p >= AG_STREAM_MIN_MS && p <= AG_STREAM_MAX_MS); }
 
+/* The commands both revisions share. Each replies and returns 1 (done), 0 (refused), or -1 (the
+ * board call failed, nothing replied yet: the caller answers hw_error). */
+static int do_claim(int i) { /* C: wheels to zero, the sender owns them */
+  if (owner != i && owner >= 0)
+    logmsg("WARNING", "%s claims control from %s", conns[i].name, conns[owner].name);
+  if (board_stop() < 0) return -1;
+  owner = i;
+  conn_send(&conns[i], 0, "c");
+  return 1;
+}
+
+static int do_set_speed(int i, long l, long r, int64_t now) { /* D,l,r: wheel speeds, units */
+  if (!may_command(i, now)) {
+    reply_error(&conns[i], "not_owner");
+    return 0;
+  }
+  l = clampi(l, -AG_SPEED_CLAMP, AG_SPEED_CLAMP);
+  r = clampi(r, -AG_SPEED_CLAMP, AG_SPEED_CLAMP);
+  if (board_set_speed((int)l, (int)r) < 0) return -1;
+  deadman_stopped = 0;
+  conn_send(&conns[i], 0, "d");
+  return 1;
+}
+
+static int do_get_speed(int i) { /* E: measured wheel speeds, units */
+  int l, r;
+  if (kh4_get_speed(&l, &r, dsPic) < 0) return -1;
+  conn_send(&conns[i], 0, "e,%d,%d", l, r);
+  return 1;
+}
+
+/* "n" then the first `count` IR values (12: ring and ground; 8: the ring, revision 1). */
+static int do_proximity(int i, int count) {
+  char buf[64], out[16 * 12];
+  int k, pos;
+  memset(buf, 0, sizeof buf);
+  if (kh4_proximity_ir(buf, dsPic) < 0) return -1;
+  pos = snprintf(out, sizeof out, "n");
+  for (k = 0; k < count; k++)
+    pos += snprintf(out + pos, sizeof out - (size_t)pos, ",%d", le16(buf, k));
+  conn_send(&conns[i], 0, "%s", out);
+  return 1;
+}
+
+static double battery_mv(const char *buf) { return le16(buf + 10, 0) * 9.76; }
+
 /* Answer one complete line (terminator removed). Returns 1 when it was a valid command. */
 static int process_line(int i, const char *line, int len, int64_t now) {
   struct conn *c = &conns[i];
@@ -318,33 +369,16 @@ static int process_line(int i, const char *line, int len, int64_t now) {
     return 1;
   case 'C': /* claim control: wheels to zero, the sender owns them */
     if (n != 0) break;
-    if (owner != i && owner >= 0)
-      logmsg("WARNING", "%s claims control from %s", c->name, conns[owner].name);
-    if (board_stop() < 0) goto hw_error;
-    owner = i;
-    conn_send(c, 0, "c");
-    return 1;
-  case 'D': { /* wheel speeds, units */
-    int l, r;
+    if ((k = do_claim(i)) < 0) goto hw_error;
+    return k;
+  case 'D': /* wheel speeds, units */
     if (n != 2) break;
-    if (!may_command(i, now)) {
-      reply_error(c, "not_owner");
-      return 0;
-    }
-    l = clampi(a[0], -AG_SPEED_CLAMP, AG_SPEED_CLAMP);
-    r = clampi(a[1], -AG_SPEED_CLAMP, AG_SPEED_CLAMP);
-    if (board_set_speed(l, r) < 0) goto hw_error;
-    deadman_stopped = 0;
-    conn_send(c, 0, "d");
-    return 1;
-  }
-  case 'E': {
-    int l, r;
+    if ((k = do_set_speed(i, a[0], a[1], now)) < 0) goto hw_error;
+    return k;
+  case 'E':
     if (n != 0) break;
-    if (kh4_get_speed(&l, &r, dsPic) < 0) goto hw_error;
-    conn_send(c, 0, "e,%d,%d", l, r);
-    return 1;
-  }
+    if ((k = do_get_speed(i)) < 0) goto hw_error;
+    return k;
   case 'G': {
     char out[8 * 12];
     int pos;
@@ -378,18 +412,10 @@ static int process_line(int i, const char *line, int len, int64_t now) {
     board_mode = kh4RegIdle;
     conn_send(c, 0, "m");
     return 1;
-  case 'N': {
-    char out[16 * 12];
-    int pos;
+  case 'N':
     if (n != 0) break;
-    memset(buf, 0, sizeof buf);
-    if (kh4_proximity_ir(buf, dsPic) < 0) goto hw_error;
-    pos = snprintf(out, sizeof out, "n");
-    for (k = 0; k < 12; k++)
-      pos += snprintf(out + pos, sizeof out - (size_t)pos, ",%d", le16(buf, k));
-    conn_send(c, 0, "%s", out);
-    return 1;
-  }
+    if ((k = do_proximity(i, 12)) < 0) goto hw_error;
+    return k;
   case 'R': {
     int32_t l, r;
     if (n != 0) break;
@@ -402,7 +428,7 @@ static int process_line(int i, const char *line, int len, int64_t now) {
     memset(buf, 0, sizeof buf);
     if (kh4_battery_status(buf, dsPic) < 0) goto hw_error;
     switch (a[0]) {
-    case 0: conn_send(c, 0, "v,%.0f", le16(buf + 10, 0) * 9.76); break;
+    case 0: conn_send(c, 0, "v,%.0f", battery_mv(buf)); break;
     case 1: conn_send(c, 0, "v,%.0f", le16s(buf + 4, 0) * 0.07813); break;
     case 2: conn_send(c, 0, "v,%.0f", le16s(buf + 6, 0) * 0.07813); break;
     case 3: conn_send(c, 0, "v,%.0f", le16(buf + 1, 0) * 1.6); break;
@@ -447,22 +473,108 @@ hw_error:
   return 0;
 }
 
+/* ------------------------------------------------------------------ revision 1 */
+
+/* Revision 1 (--protocol 1), docs/agent-protocol.md "Revision 1": B C D E G H N V only, errors
+ * z,<reason> (unknown_command, bad_args, line_too_long, hw_error, not_owner), replies end with
+ * LF, a line ends with LF only (a CR before it is dropped); no streaming, no ultrasonic. The
+ * ownership and the deadman are revision 2's, except that only D needs the ownership. */
+static int process_line_rev1(int i, const char *line, int len, int64_t now) {
+  struct conn *c = &conns[i];
+  long a[AG_MAX_ARGS];
+  char buf[64];
+  int n, k;
+  char cmd;
+
+  if (len > 0 && line[len - 1] == '\r') len--; /* CR LF */
+  if (len == 0) {
+    reply_error(c, "bad_args");
+    return 0;
+  }
+  cmd = line[0];
+  if (!(cmd >= 'A' && cmd <= 'Z') || strchr("BCDEGHNV", cmd) == NULL) {
+    reply_error(c, "unknown_command");
+    return 0;
+  }
+  n = parse_args(line, len, a);
+  switch (cmd) {
+  case 'B': /* protocol revision, firmware byte */
+    if (n != 0) break;
+    memset(buf, 0, sizeof buf);
+    if (kh4_revision(buf, dsPic) < 0) goto hw_error;
+    conn_send(c, 0, "b,1,%d", (unsigned char)buf[0]);
+    return 1;
+  case 'C':
+    if (n != 0) break;
+    if ((k = do_claim(i)) < 0) goto hw_error;
+    return k;
+  case 'D':
+    if (n != 2) break;
+    if ((k = do_set_speed(i, a[0], a[1], now)) < 0) goto hw_error;
+    return k;
+  case 'E':
+    if (n != 0) break;
+    if ((k = do_get_speed(i)) < 0) goto hw_error;
+    return k;
+  case 'G': /* set the encoder counters (G,0,0 resets them) */
+    if (n != 2) break;
+    if (kh4_ResetEncoders(dsPic) < 0) goto hw_error;
+    enc_off_l = (int32_t)a[0];
+    enc_off_r = (int32_t)a[1];
+    conn_send(c, 0, "g");
+    return 1;
+  case 'H': { /* encoder counters, pulses */
+    int32_t l, r;
+    if (n != 0) break;
+    if (board_encoders(&l, &r) < 0) goto hw_error;
+    conn_send(c, 0, "h,%ld,%ld", (long)l, (long)r);
+    return 1;
+  }
+  case 'N': /* the 8 ring IR values */
+    if (n != 0) break;
+    if ((k = do_proximity(i, 8)) < 0) goto hw_error;
+    return k;
+  case 'V': { /* battery: mV, remaining capacity %, charger plugged */
+    int ch;
+    if (n != 0) break;
+    memset(buf, 0, sizeof buf);
+    if (kh4_battery_status(buf, dsPic) < 0 || (ch = kh4_battery_charge(dsPic)) < 0) goto hw_error;
+    conn_send(c, 0, "v,%.0f,%d,%d", battery_mv(buf), (unsigned char)buf[3], ch);
+    return 1;
+  }
+  default:
+    break;
+  }
+  reply_error(c, "bad_args");
+  return 0;
+hw_error:
+  logmsg("ERROR", "board call failed for command %c", cmd);
+  reply_error(c, "hw_error");
+  return 0;
+}
+
 static void feed(int i, const char *data, size_t len, int64_t now) {
   struct conn *c = &conns[i];
+  int cr_ends = opt.protocol != 1; /* revision 2: CR, LF and CR LF end a line; revision 1: LF */
   size_t k;
   for (k = 0; k < len && conns[i].fd >= 0; k++) {
     char ch = data[k];
-    if (ch == '\n' && c->last_cr) { /* the LF of a CR LF pair */
+    if (cr_ends && ch == '\n' && c->last_cr) { /* the LF of a CR LF pair */
       c->last_cr = 0;
       continue;
     }
-    c->last_cr = ch == '\r';
-    if (ch == '\r' || ch == '\n') {
+    c->last_cr = cr_ends && ch == '\r';
+    if ((cr_ends && ch == '\r') || ch == '\n') {
+      int valid;
       if (c->overflow) {
         reply_error(c, "line_too_long");
-      } else if (process_line(i, c->in, c->inlen, now) && owner == i) {
-        owner_last_ms = now;
+        valid = 0;
+      } else if (opt.protocol == 1) {
+        valid = process_line_rev1(i, c->in, c->inlen, now);
+      } else {
+        valid = process_line(i, c->in, c->inlen, now);
       }
+      if (valid && owner == i) owner_last_ms = now;
       c->inlen = 0;
       c->overflow = 0;
     } else if (c->inlen < AG_MAX_LINE - 1) {
@@ -638,7 +750,8 @@ static void on_signal(int sig) { quit_signal = sig; }
 static void usage(FILE *f) {
   fprintf(f,
           "usage: khepera-agent [--port N] [--bind ADDR] [--no-tcp] [--serial DEV [--baud B]]\n"
-          "                     [--deadman-ms MS] [--us-mask M] [--verbose] [--version]\n"
+          "                     [--deadman-ms MS] [--us-mask M] [--protocol 1|2] [--verbose]\n"
+          "                     [--version]\n"
           "Khepera IV agent, protocol revision %d (a superset of K-Team's kh4server).\n"
           "  --port N         TCP port (default 50007; 0 = any free port, printed at start)\n"
           "  --bind ADDR      IPv4 address to listen on (default 127.0.0.1; 0.0.0.0 = all)\n"
@@ -647,7 +760,9 @@ static void usage(FILE *f) {
           "  --baud B         9600, 19200, 38400, 57600, 115200 or 230400\n"
           "  --deadman-ms MS  stop the wheels after MS ms without a valid command from the\n"
           "                   owner (default 250, 20..10000)\n"
-          "  --us-mask M      ultrasonic sensors to activate, bit 0 = left 90 deg (default 31)\n",
+          "  --us-mask M      ultrasonic sensors to activate, bit 0 = left 90 deg (default 31)\n"
+          "  --protocol 1|2   protocol revision to serve (default 2; 1 = our first protocol,\n"
+          "                   for the controllers written for it: no streaming, no ultrasonic)\n",
           AG_PROTOCOL_REVISION);
 }
 
@@ -671,7 +786,8 @@ static int parse_options(int argc, char **argv) {
       usage(stdout);
       exit(0);
     } else if (strcmp(o, "--version") == 0) {
-      printf("khepera-agent %s (protocol revision %d)\n", AG_VERSION, AG_PROTOCOL_REVISION);
+      printf("khepera-agent %s (protocol revision %d; revision 1 with --protocol 1)\n", AG_VERSION,
+             AG_PROTOCOL_REVISION);
       exit(0);
     } else if (strcmp(o, "--no-tcp") == 0) {
       opt.tcp = 0;
@@ -697,6 +813,10 @@ static int parse_options(int argc, char **argv) {
     } else if (strcmp(o, "--deadman-ms") == 0) {
       if (parse_long(val, 20, 10000, &v) != 0) goto bad;
       opt.deadman_ms = v;
+      k++;
+    } else if (strcmp(o, "--protocol") == 0) {
+      if (parse_long(val, 1, 2, &v) != 0) goto bad;
+      opt.protocol = (int)v;
       k++;
     } else if (strcmp(o, "--us-mask") == 0) {
       if (parse_long(val, 0, 31, &v) != 0) goto bad;
@@ -759,7 +879,7 @@ int main(int argc, char **argv) {
     return 1;
   }
   printf("khepera-agent ready: protocol %d, tcp %s:%d, serial %s, deadman %ld ms\n",
-         AG_PROTOCOL_REVISION, opt.tcp ? opt.bind_addr : "off", opt.tcp ? opt.port : 0,
+         opt.protocol, opt.tcp ? opt.bind_addr : "off", opt.tcp ? opt.port : 0,
          opt.serial ? opt.serial : "off", opt.deadman_ms);
   fflush(stdout);
 

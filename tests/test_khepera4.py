@@ -470,6 +470,32 @@ def test_deadman_and_disconnect_against_sim_robot_process(sim_process):
     assert p4["x"] == pytest.approx(p3["x"], abs=1e-6)  # stopped on disconnect
 
 
+def test_protocol_server_rev1_dialect():
+    """``sim_robot --protocol rev1`` over TCP: revision 1's replies and errors with LF endings,
+    a line ends with LF only (a lone CR is part of the line), one owner (``z,not_owner``), the
+    owner's hang-up stops the wheels and frees them."""
+    from sim_robot.protocol_server import serve_in_thread
+    from sim_robot.sim import Simulator
+
+    sim = Simulator(deadman_s=None, max_accel_mm_s2=math.inf)
+    server = serve_in_thread(sim, "127.0.0.1", 0, dialect="rev1")
+    c1, c2 = _Line(server.port), _Line(server.port)
+    try:
+        assert c1.ask(b"B\n") == b"b,1,66\n" and c1.ask(b"Y\n") == b"z,unknown_command\n"
+        assert c1.ask(b"E\rE\n") == b"z,bad_args\n" and c1.ask(b"E\r\n") == b"e,0,0\n"
+        assert c1.ask(b"G,0,0\n") == b"g\n" and c1.ask(b"D,300,300\n") == b"d\n"
+        assert c2.ask(b"D,100,100\n") == b"z,not_owner\n" and server.refused == 1
+        assert sim.command()[0] == pytest.approx(300 * 0.6781)
+        assert len(parse_reply(c1.ask(b"H\n"), "h", "rev1")) == 2 and len(parse_reply(c1.ask(b"N\n"), "n", "rev1")) == 8
+        c1.close()
+        assert wait_for(lambda: sim.command() == (0.0, 0.0), 1.0)  # the owner hung up: stopped
+        assert c2.ask(b"D,100,100\n") == b"d\n"  # and the wheels are free
+    finally:
+        c1.close()
+        c2.close()
+        server.close()
+
+
 def test_protocol_server_kh4server_dialect_is_the_stock_server():
     """``sim_robot --protocol kh4server``: stock letters only, every error a bare ``$``, no
     ownership (any connection drives) and no deadman (silence and hang-ups leave the wheels

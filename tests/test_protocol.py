@@ -16,6 +16,8 @@ from hal.protocol import (
     MAX_LINE,
     MAX_SPEED_UNITS,
     REPLY_COUNTS,
+    REV1_ARG_COUNTS,
+    REV1_REPLY_COUNTS,
     AgentError,
     LineAssembler,
     ProtocolError,
@@ -286,6 +288,52 @@ def test_parse_command_rejects(line, reason, dialect):
     with pytest.raises(ProtocolError) as err:
         parse_command(line, dialect)
     assert error_reason(err.value) == reason
+
+
+# -- revision 1 -----------------------------------------------------------------------------
+def test_revision1_encoding_and_parsing():
+    """docs/agent-protocol.md "Revision 1": H encoders, G,l,r sets them, N 8 values, V three
+    fields, B protocol and firmware, z,<reason> errors, LF endings."""
+    assert encode_command("H", dialect="rev1") == b"H\n"
+    assert encode_set_counters(5, -5, dialect="rev1") == b"G,5,-5\n"
+    assert encode_reply("h", 10, -12, dialect="rev1") == b"h,10,-12\n"
+    assert encode_reply("b", 1, 66, dialect="rev1") == b"b,1,66\n"
+    assert encode_reply("v", 7610, 87, 0, dialect="rev1") == b"v,7610,87,0\n"
+    assert encode_error("not_owner", "rev1") == b"z,not_owner\n"
+    assert parse_reply(b"h,1473,1475\n", "H", "rev1") == (1473, 1475)
+    assert parse_reply(b"b,1,-1\n", "b", "rev1") == (1, -1)  # -1: no motor board
+    assert parse_reply(b"n,0,0,3,120,2,0,0,0\n", "n", "rev1") == (0, 0, 3, 120, 2, 0, 0, 0)
+    with pytest.raises(AgentError) as err:
+        parse_reply(b"z,not_owner\n", "d", "rev1")
+    assert err.value.reason == "not_owner"
+    for line, expect in ((b"b,E,2\r\n", "b"), (b"n,1,2,3,4,5,6,7,8,9,10,11,12\r\n", "n"), (b"$\r\n", "d")):
+        with pytest.raises(ProtocolError):  # revision 2 / stock replies are not revision 1's
+            parse_reply(line, expect, "rev1")
+    with pytest.raises(ProtocolError):
+        parse_reply(b"r,1,2\r\n", "r", "rev1")
+    with pytest.raises(ProtocolError):
+        encode_command("R", dialect="rev1")
+    assert parse_command(b"G,0,0\r\n", "rev1") == ("G", (0, 0))
+    assert parse_command(b"H\n", "rev1") == ("H", ())
+    for line, reason in ((b"R\n", "unknown_command"), (b"Y\n", "unknown_command"), (b"X\n", "unknown_command"),
+                         (b"W,1\n", "unknown_command"), (b"G\n", "bad_args"), (b"V,0\n", "bad_args"),
+                         (b"\n", "bad_args"), (b"D," + b"1" * 200 + b"\n", "line_too_long")):
+        with pytest.raises(ProtocolError) as err:
+            parse_command(line, "rev1")
+        assert error_reason(err.value, "rev1") == reason, line
+    with pytest.raises(ProtocolError, match="unknown dialect"):
+        parse_command(b"E\n", "rev3")
+
+
+@FUZZ
+@given(st.binary(max_size=200), st.sampled_from(sorted(REV1_REPLY_COUNTS)))
+def test_fuzz_revision1_parsers_arbitrary_bytes(data, letter):
+    result = _only_protocol_errors(parse_reply, data, letter, "rev1")
+    if result is not None:
+        assert len(result) == REV1_REPLY_COUNTS[letter]
+    result = _only_protocol_errors(parse_command, data, "rev1")
+    if result is not None:
+        assert result[0] in REV1_ARG_COUNTS and len(result[1]) == REV1_ARG_COUNTS[result[0]]
 
 
 # -- framing --------------------------------------------------------------------------------

@@ -1,10 +1,11 @@
-"""The C robot agent (agent/, protocol revision 2) end to end: the real binary, built with
+"""The C robot agent (agent/, protocol revision 2, and revision 1 with ``--protocol 1``) end to
+end: the real binary, built with
 ``-fsanitize=address,undefined`` against the fake motor board (agent/fake), driven over real
 TCP on loopback and over a pty (the serial transport), the fake board's truth pose read from its
 truth file. Every agent is stopped with SIGTERM at the end of its test and must exit 0 with no
 sanitizer report (a report, or a leak, makes the exit code 86 and fails the test).
 
-Protocol: docs/khepera4-protocol.md, section "Revision 2".
+Protocol: docs/agent-protocol.md.
 """
 
 from __future__ import annotations
@@ -110,13 +111,14 @@ def run_agent(agent_bin: Path, tmp_path: Path, *args: str, serial: str | None = 
 
 
 class LineClient:
-    """A minimal revision-2 client: one command line, one reply line; ``@`` lines are stream
-    lines, kept in ``self.stream``."""
+    """A minimal client: one command line, one reply line; ``@`` lines are stream lines, kept in
+    ``self.stream``. Replies end with CR LF (revision 2), or LF (``end=b"\\n"``, revision 1)."""
 
     def __init__(self, read, write, close):
         self._read, self._write, self._close = read, write, close
         self._buf = b""
         self.stream: list[bytes] = []
+        self.end = b"\r\n"
 
     @classmethod
     def tcp(cls, port: int) -> "LineClient":
@@ -157,11 +159,11 @@ class LineClient:
         """The next reply line (stream lines are set aside), without its CR LF."""
         while True:
             raw = self.raw_line()
-            assert raw.endswith(b"\r\n"), raw
+            assert raw.endswith(self.end) and (self.end == b"\r\n" or not raw.endswith(b"\r\n")), raw
             if raw.startswith(b"@"):
                 self.stream.append(raw[:-2])
                 continue
-            return raw[:-2].decode("ascii")
+            return raw[:-len(self.end)].decode("ascii")
 
     def cmd(self, line: str) -> str:
         self.send(line.encode("ascii") + b"\n")
@@ -235,7 +237,7 @@ def test_straight_and_full_turn_match_the_board_truth(agent_bin, tmp_path, trans
         e0 = read_encoders(c)
         t0 = agent.truth()
         target = 1000.0 / PULSE_MM  # pulses per wheel for 1 m
-        drive_until(c, 1000, 1000, lambda e: (delta32(e0[0], e[0]) + delta32(e0[1], e[1])) / 2 >= target)
+        drive_until(c, 1400, 1400, lambda e: (delta32(e0[0], e[0]) + delta32(e0[1], e[1])) / 2 >= target)
         time.sleep(0.05)
         e1 = read_encoders(c)
         t1 = agent.truth()
@@ -246,7 +248,7 @@ def test_straight_and_full_turn_match_the_board_truth(agent_bin, tmp_path, trans
         assert e1[0] < 0 < e0[0], "the left counter wrapped past +2^31"
 
         full = 2 * math.pi * WHEEL_DISTANCE_MM / 2 / PULSE_MM  # pulses per wheel for one turn
-        drive_until(c, -600, 600, lambda e: delta32(e1[1], e[1]) >= full)
+        drive_until(c, -1000, 1000, lambda e: delta32(e1[1], e[1]) >= full)
         time.sleep(0.05)
         e2 = read_encoders(c)
         t2 = agent.truth()
@@ -407,9 +409,9 @@ def test_one_controller_at_a_time_and_takeover(agent_bin, tmp_path):
         wait_wheels_zero(agent, 1.0)
 
 
-def fuzz_lines(n: int, seed: int) -> list[bytes]:
+def fuzz_lines(n: int, seed: int, revision: int = 2) -> list[bytes]:
     """Random and malformed lines (no line terminators inside) that must not move the robot:
-    valid D, Q, W and C commands are filtered out."""
+    valid D, Q, W and C commands are filtered out (revision 1: D, G and C)."""
     rng = random.Random(seed)
     letters = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdez$@,"
     templates = [
@@ -420,6 +422,8 @@ def fuzz_lines(n: int, seed: int) -> list[bytes]:
         b"\x00", b"D\x00,1,1", b"\xff\xfe", b"Z", b"X", b"A,1", b"K,1,2,3", b",", b"", b"1,2",
     ]
     valid = re.compile(rb"^(D,[+-]?\d{1,10},[+-]?\d{1,10}|Q,[+-]?\d{1,10},[+-]?\d{1,10}|W,[01](,\d+,\d+,\d+)?|C)$")
+    if revision == 1:
+        valid = re.compile(rb"^(D,[+-]?\d{1,10},[+-]?\d{1,10}|G,[+-]?\d{1,10},[+-]?\d{1,10}|C)$")
     out: list[bytes] = []
     while len(out) < n:
         kind = rng.random()
@@ -439,38 +443,42 @@ def fuzz_lines(n: int, seed: int) -> list[bytes]:
     return out
 
 
-@pytest.mark.parametrize("transport", ["tcp", "serial"])
-def test_random_and_malformed_lines(agent_bin, tmp_path, transport):
-    """1,000 random and malformed lines: one reply per line, in order, errors as `$,reason`,
-    the agent stays up and nothing moves."""
-    lines = fuzz_lines(1000, seed=11 if transport == "tcp" else 12)
-    with link(agent_bin, tmp_path, transport) as (agent, c):
-        assert c.cmd("Y").startswith("y,2")
-        enc0 = read_encoders(c)
+@pytest.mark.parametrize("transport,revision", [("tcp", 2), ("serial", 2), ("tcp", 1)])
+def test_random_and_malformed_lines(agent_bin, tmp_path, transport, revision):
+    """1,000 random and malformed lines: one reply per line, in order, errors as `$,reason`
+    (revision 1: `z,reason`, LF endings), the agent stays up and nothing moves."""
+    lines = fuzz_lines(1000, seed={("tcp", 2): 11, ("serial", 2): 12}.get((transport, revision), 13), revision=revision)
+    with link(agent_bin, tmp_path, transport, "--protocol", str(revision)) as (agent, c):
+        if revision == 2:
+            assert c.cmd("Y").startswith("y,2")
+        else:
+            c.end = b"\n"
         t0 = agent.truth()
+        end = c.end
+        error = re.compile(r"\$,(unknown_command|unsupported|bad_args|line_too_long|empty_line|not_owner)" if revision == 2
+                           else r"z,(unknown_command|bad_args|line_too_long|not_owner)")
         replies: list[str] = []
         for k in range(0, len(lines), 50):  # pipelined in batches
             batch = lines[k:k + 50]
             c.send(b"".join(line + b"\n" for line in batch))
             for line in batch:
                 raw = c.raw_line()
-                assert raw.endswith(b"\r\n"), (line, raw)
+                assert raw.endswith(end) and (revision == 2 or not raw.endswith(b"\r\n")), (line, raw)
                 assert not raw.startswith(b"@"), (line, raw)  # no W slipped through
-                replies.append(raw[:-2].decode("ascii"))
+                replies.append(raw[:-len(end)].decode("ascii"))
         assert len(replies) == len(lines)
         for line, reply in zip(lines, replies):
-            if reply.startswith("$"):
-                assert re.fullmatch(r"\$,(unknown_command|unsupported|bad_args|line_too_long|empty_line|not_owner)", reply), (line, reply)
-            else:  # a random line that happened to be a valid read (E, B, M, I, ...)
-                assert reply[0] == chr(line[0]).lower(), (line, reply)
-        assert sum(r == "$,line_too_long" for r in replies) > 20
+            if reply[:1] in ("$", "z") and error.fullmatch(reply):
+                continue
+            # a random line that happened to be a valid read (E, B, M, I, N, H ...)
+            assert reply[0] == chr(line[0]).lower() and not reply.startswith(("$", "z,")), (line, reply)
+        assert sum(r.endswith(",line_too_long") for r in replies) > 20
         assert agent.proc.poll() is None
         assert c.cmd("E") == "e,0,0"
         t1 = agent.truth()
         assert (t1["x"], t1["y"], t1["theta"]) == (t0["x"], t0["y"], t0["theta"])
         assert t1["vl"] == 0 and t1["vr"] == 0
-        assert c.cmd("B") == "b,E,2"
-        del enc0  # encoders may have been reset by a random I; the pose is the truth
+        assert c.cmd("B") == ("b,E,2" if revision == 2 else "b,1,66")
 
 
 def test_stock_kh4server_subset(agent_bin, tmp_path):
@@ -507,6 +515,48 @@ def test_stock_kh4server_subset(agent_bin, tmp_path):
             assert wait_for(lambda: agent.truth()["vl"] == 50, 1.0)
         finally:
             c.close()
+
+
+def test_revision1_mode(agent_bin, tmp_path):
+    """`--protocol 1`: revision 1 (docs/agent-protocol.md) for the controllers written for it:
+    `H` encoders, `G,l,r` sets them, `N` 8 values, `V` one reply, `B` `b,1,firmware`, `z,reason`
+    errors, LF endings, a lone CR is part of the line; one owner (`D` refused with
+    `z,not_owner`, `C` claims); the deadman: wheels stopped 250 ms after the owner's last valid
+    command."""
+    with run_agent(agent_bin, tmp_path, "--protocol", "1") as agent:
+        assert agent.proc.ready_match.group(1) == "1"
+        c, other = agent.tcp(), agent.tcp()
+        c.end = other.end = b"\n"
+        try:
+            assert c.cmd("Y") == "z,unknown_command"  # what the backend's detection relies on
+            assert c.cmd("B") == "b,1,66"
+            assert c.cmd("G,1000,-1000") == "g"
+            assert c.cmd("H") == "h,1000,-1000"
+            assert c.cmd("D,100,-100") == "d"
+            assert other.cmd("E") == "e,100,-100"  # reads are served to everyone
+            assert other.cmd("D,5,5") == "z,not_owner" and agent.truth()["vl"] == 100
+            time.sleep(0.05)
+            left, right = (int(v) for v in c.cmd("H").split(",")[1:])
+            assert left > 1400 and right < -1400
+            ir = c.cmd("N").split(",")
+            assert ir[0] == "n" and len(ir) == 9 and int(ir[4]) > 50  # the post ahead, front sensor
+            assert c.cmd("V") == "v,7603,87,0"
+            for line, reason in (("R", "unknown_command"), ("W,1", "unknown_command"), ("Q,0,0", "unknown_command"),
+                                 ("d,1,1", "unknown_command"), ("D,1", "bad_args"), ("V,0", "bad_args"), ("", "bad_args"),
+                                 ("E" * 128, "line_too_long")):
+                assert c.cmd(line) == f"z,{reason}", line
+            c.send(b"E\rE\nE\r\n")  # LF ends a line, a CR before it is dropped, a lone CR is not an ending
+            assert [c.reply(), c.reply()] == ["z,bad_args", "e,100,-100"]
+            t_last = time.monotonic()
+            wait_wheels_zero(agent, 1.0)  # the owner falls silent
+            assert 0.2 <= time.monotonic() - t_last <= 0.4
+            assert other.cmd("C") == "c"
+            assert c.cmd("D,100,100") == "z,not_owner"
+            assert other.cmd("D,50,50") == "d" and agent.truth()["vl"] == 50
+        finally:
+            c.close()
+            other.close()
+        wait_wheels_zero(agent, 1.0)  # the owner's connection closed
 
 
 def test_sensors_follow_the_world_file(agent_bin, tmp_path):
@@ -598,7 +648,8 @@ def test_sigterm_stops_the_wheels_and_idles_the_motors(agent_bin, tmp_path, sig)
 
 
 def test_bad_options_are_refused(agent_bin):
-    for args in (["--port", "x"], ["--deadman-ms", "5"], ["--baud", "1234"], ["--no-tcp"], ["--frobnicate"]):
+    for args in (["--port", "x"], ["--deadman-ms", "5"], ["--baud", "1234"], ["--no-tcp"], ["--frobnicate"],
+                 ["--protocol", "3"], ["--protocol", "rev1"]):
         res = subprocess.run([str(agent_bin), *args], capture_output=True, text=True, timeout=10,
                              env={**os.environ, **SANITIZER_ENV})
         assert res.returncode == 2, (args, res.stderr)

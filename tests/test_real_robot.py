@@ -2,8 +2,10 @@
 
 - our agent: the real ``khepera-agent`` binary (agent/, built with the sanitizers against the
   fake motor board) driven by the service (``--hal khepera4 --robot-url tcp://...``): a Table 1
-  mission succeeds and the fake board's truth ends within the tolerance of the goal; the
-  service SIGKILLed mid-mission: the agent's deadman stops the wheels (the board's truth);
+  mission succeeds and the fake board's truth ends within the tolerance of the goal, with the
+  agent serving revision 2 (streamed odometry, the default) and revision 1 (``--protocol 1``,
+  detected by the backend, polled, no ultrasonic); then the service SIGKILLed mid-mission: the
+  agent's deadman stops the wheels (the board's truth);
 - K-Team's stock dialect: ``sim_robot --protocol kh4server`` driven by the service
   (``--robot-url kh4server+tcp://... --accept-no-deadman``): the same mission, judged by the
   simulator's truth; without ``--accept-no-deadman`` the service refuses to start (exit 2).
@@ -43,74 +45,84 @@ def _prefix() -> list[str]:
 
 
 @contextlib.contextmanager
-def _agent_at_start(agent_bin, tmp_path):  # noqa: F811
+def _agent_at_start(agent_bin, tmp_path, *args):  # noqa: F811
     import tests.test_agent as ta
 
     world = f"pose {START[0]} {START[1]} {START[2]!r}\nground 900\n"
     old, ta.WORLD = ta.WORLD, world
     try:
-        with run_agent(agent_bin, tmp_path) as agent:
+        with run_agent(agent_bin, tmp_path, *args) as agent:
             yield agent
     finally:
         ta.WORLD = old
 
 
-def _mission(client, speed=400.0):
+def _mission(client, speed=500.0):
     sc = scenario("table-1")
     r = client.post("/missions", json={"map": sc["map"], "goal": GOAL, "speed_mm_s": speed})
     assert r.status_code == 201, r.text
     return r.json()["id"]
 
 
-def test_service_drives_table1_through_the_real_agent(agent_bin, tmp_path):  # noqa: F811
+@pytest.mark.parametrize("revision", [2, 1])
+def test_service_drives_table1_through_the_real_agent(agent_bin, tmp_path, revision):  # noqa: F811
+    """The same ``tcp://`` URL for both: the backend tells the revisions apart by the hello."""
     prefix = _prefix()
-    with _agent_at_start(agent_bin, tmp_path) as agent, \
+    with _agent_at_start(agent_bin, tmp_path, "--protocol", str(revision)) as agent, \
             start_service(str(tmp_path / "a.db"), _alone(), [*prefix, "--hal", "khepera4", "--robot-url",
                                                         f"tcp://127.0.0.1:{agent.port}", "--initial-pose",
-                                                        POSE]) as (_, url, zport), \
+                                                        POSE]) as (service, url, zport), \
             httpx.Client(base_url=url, timeout=10.0) as client, zenoh_session(zport) as session, \
             JsonCollector(session, f"{prefix[1]}/sensors/ultrasonic") as us, \
             JsonCollector(session, f"{prefix[1]}/sensors/proximity") as prox:
         robot = wait_connected(client)
         backend = robot["backend"]
         assert backend["dialect"] == "agent" and backend["deadman"] is True and backend["warning"] is None
-        assert backend["agent"]["protocol"] == 2 and backend["agent"]["deadman_ms"] == 250
-        assert wait_for(lambda: client.get("/robot").json()["backend"]["ultrasonic_mm"] is not None, 3.0)
+        assert backend["agent"]["protocol"] == revision and backend["streaming"] is (revision == 2)
+        assert backend["agent"]["deadman_ms"] == (250 if revision == 2 else None)  # revision 1 has no hello
+        assert wait_for(lambda: client.get("/robot").json()["backend"]["proximity"] is not None, 3.0)
+        if revision == 2:
+            assert wait_for(lambda: client.get("/robot").json()["backend"]["ultrasonic_mm"] is not None, 3.0)
         b = client.get("/robot").json()["backend"]
-        assert len(b["proximity"]) == 8 and b["ground"] == [900, 900, 900, 900], b
+        assert len(b["proximity"]) == 8 and b["ground"] == ([900, 900, 900, 900] if revision == 2 else None), b
+        assert b["battery"]["voltage_mv"] == 7603
         # the service publishes the agent's readings on the simulator's keys and payloads
-        assert us.wait_count(2, 5.0) and prox.wait_count(2, 5.0)
-        u, p = us.latest(), prox.latest()
-        assert len(u["ranges_mm"]) == 5 and len(p["values"]) == 8 and u["seq"] >= 2 and p["stamp"] > 0
+        # (revision 1 has no ultrasonic: the HAL's reading stays empty, nothing is published)
+        assert prox.wait_count(2, 5.0)
+        p = prox.latest()
+        assert len(p["values"]) == 8 and p["stamp"] > 0
+        if revision == 2:
+            assert us.wait_count(2, 5.0)
+            u = us.latest()
+            assert len(u["ranges_mm"]) == 5 and u["seq"] >= 2
         doc = wait_terminal(client, _mission(client), 90)
         assert doc["state"] == "succeeded", (doc["error"], doc["result"])
         truth = agent.truth()
         miss = math.hypot(truth["x"] - GOAL["x"], truth["y"] - GOAL["y"])
         assert miss < doc["tolerance_mm"] + 5.0, (truth, doc["result"])
         assert truth["vl"] == 0 and truth["vr"] == 0
-        print(f"\nreal agent table-1: {doc['result']['time_s']:.2f} s, final error "
+        if revision == 1:
+            assert b["ultrasonic_mm"] is None and us.docs() == [], us.docs()[:1]
+            assert client.get("/robot").json()["backend"]["stream_lines"] == 0
+        print(f"\nreal agent (revision {revision}) table-1: {doc['result']['time_s']:.2f} s, final error "
               f"{doc['result']['final_error_mm']:.2f} mm (odometry), {miss:.2f} mm (board truth)")
 
-
-def test_the_agent_stops_the_wheels_when_the_service_is_killed(agent_bin, tmp_path):  # noqa: F811
-    with _agent_at_start(agent_bin, tmp_path) as agent:
-        with start_service(str(tmp_path / "k.db"), _alone(), [*_prefix(), "--hal", "khepera4", "--robot-url",
-                                                         f"tcp://127.0.0.1:{agent.port}", "--initial-pose",
-                                                         POSE]) as (proc, url, _z), \
-                httpx.Client(base_url=url, timeout=10.0) as client:
-            wait_connected(client)
-            mid = _mission(client)
-            wait_terminal(client, mid, 20, states=("running",))
-            assert wait_for(lambda: agent.truth()["vl"] != 0 and agent.truth()["vr"] != 0, 5.0)
-            os.killpg(proc.pid, signal.SIGKILL)
-            t_kill = time.monotonic()
-            assert wait_for(lambda: agent.truth()["vl"] == 0 and agent.truth()["vr"] == 0, 2.0, interval=0.002)
-            stopped_after = time.monotonic() - t_kill
-            proc.wait(5)
-        # the kernel closes the killed controller's connection: rule 2 (at once), within 300 ms
+        # then the service is SIGKILLed in the middle of a mission (back to the start): the kernel
+        # closes its connection and the agent stops the wheels at once (rule 2), within 300 ms
+        r = client.post("/missions", json={"map": scenario("table-1")["map"], "goal": {"x": 2000, "y": 1500},
+                                           "speed_mm_s": 500})
+        assert r.status_code == 201, r.text
+        wait_terminal(client, r.json()["id"], 20, states=("running",))
+        assert wait_for(lambda: agent.truth()["vl"] != 0 and agent.truth()["vr"] != 0, 5.0)
+        os.killpg(service.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert wait_for(lambda: agent.truth()["vl"] == 0 and agent.truth()["vr"] == 0, 2.0, interval=0.002)
+        stopped_after = time.monotonic() - t_kill
+        service.wait(5)
         assert stopped_after < 0.3, stopped_after
-        print(f"\nreal agent: wheels stopped {stopped_after * 1000:.1f} ms after the service was SIGKILLed")
-        assert agent.logged("WARNING")
+        print(f"real agent (revision {revision}): wheels stopped {stopped_after * 1000:.1f} ms after the service "
+              "was SIGKILLed")
+        assert agent.logged("owner", "gone")
 
 
 @contextlib.contextmanager
@@ -165,22 +177,23 @@ def test_the_service_refuses_kh4server_over_tcp_without_accept_no_deadman(tmp_pa
     assert Settings(hal="khepera4", robot_url="kh4server+serial:///dev/ttyUSB0").accept_no_deadman is False
 
 
-@pytest.mark.parametrize("stream", [False, True])
-def test_backend_drives_the_real_agent_polled_and_streaming(agent_bin, tmp_path, stream):  # noqa: F811
+@pytest.mark.parametrize("query,stream", [("?stream=0", False), ("", True)])
+def test_backend_drives_the_real_agent_polled_and_streaming(agent_bin, tmp_path, query, stream):  # noqa: F811
     """The khepera4 backend alone against the real agent: 500 mm straight, odometry within 1 %
-    of the fake board's truth, polled and with the agent's streaming mode."""
+    of the fake board's truth, polled (``?stream=0``) and with the agent's streaming mode (the
+    default)."""
     from hal.base import WheelCommand
     from hal.khepera4 import Khepera4Backend
 
     with run_agent(agent_bin, tmp_path) as agent:
         t0 = agent.truth()
-        b = Khepera4Backend(f"tcp://127.0.0.1:{agent.port}?stream={int(stream)}", initial_pose=(0, 0, 0))
+        b = Khepera4Backend(f"tcp://127.0.0.1:{agent.port}{query}", initial_pose=(0, 0, 0))
         try:
             b.connect()
             b.activate()
             deadline = time.monotonic() + 10.0
             while time.monotonic() < deadline and (b.read() is None or b.read().x < 500.0):
-                b.write(WheelCommand(300.0, 300.0))
+                b.write(WheelCommand(600.0, 600.0))
                 time.sleep(0.02)
             for _ in range(20):
                 b.write(WheelCommand(0.0, 0.0))

@@ -1,26 +1,32 @@
-"""Latency of the C robot agent (agent/, protocol revision 2): polled versus streaming odometry.
+"""Latency of the C robot agent (agent/): polled revision 1 versus streaming revision 2.
 
     .venv/bin/python bench/bench_agent_latency.py [--seconds 6] [--delays 0,3] [--i2c-us 0]
 
 The real ``khepera-agent`` binary (optimised host build, ``make -C agent``, against the fake
-motor board) runs on loopback. A 50 Hz controller loop changes its wheel command every 10th
-tick (200 <-> 300 units; every tick starts at a random 0..10 ms phase, so that it does not
-lock onto the agent's 10 ms stream) and we time, on the local monotonic clock, from sending that ``D`` to
-the arrival of the first odometry that reflects it:
+motor board) runs on loopback, twice: ``--protocol 1`` (revision 1) and the default (revision
+2). A 50 Hz controller loop changes its wheel command every 10th tick (200 <-> 300 units; every
+tick starts at a random 0..10 ms phase, so that it does not lock onto the agent's 10 ms stream)
+and we time, on the local monotonic clock, from sending that ``D`` to the arrival of the first
+odometry that reflects it. The controller follows the khepera4 backend's tick pattern
+(hal/khepera4.py) for each:
 
-- **polled** (the revision-1 pattern, also what a stock kh4server client does): every tick sends
-  ``D``, then ``R`` (encoders) and ``E`` (speeds), each waiting for its reply; the command shows
-  in the ``E`` reply of the same tick. The tick is blocked for three round trips.
-- **streaming** (``W,1``): the agent pushes ``@o`` odometry lines every 10 ms; every tick only
-  sends ``D`` (its ``d`` reply is read asynchronously, nothing blocks); the command shows in the
-  next ``@o`` line.
+- **revision 1, polled** (what the backend does with a revision-1 agent, and what a stock
+  kh4server client does with ``R``): every tick sends ``D``, then ``H`` (encoders) and ``E``
+  (speeds), each waiting for its reply; every 25th tick (0.5 s) also ``N`` and ``V``. The
+  command shows in the ``E`` reply of the same tick; the tick is blocked for three round trips.
+- **revision 2, streaming** (the backend's default): ``W,1,10,20,100`` (``@o`` odometry every
+  10 ms, ``@n`` IR every 20 ms, ``@g`` ultrasonic every 100 ms); every tick only sends ``D`` (its
+  ``d`` reply is read asynchronously, nothing blocks), every 25th also ``V,0``, ``V,5``, ``V,6``;
+  the command shows in the next ``@o`` line.
+- **revision 2, polled** (``?stream=0``), for reference: the revision-1 pattern with ``R`` for
+  ``H`` (and ``N``, ``G``, ``V,k`` every 25th tick).
 
 ``--delays`` adds a one-way delay (ms) in both directions through a small TCP relay, standing in
 for the robot's Wi-Fi (a few ms); 0 = direct loopback. ``--i2c-us`` makes every fake board call
 sleep that long (a real I2C transaction takes a few hundred microseconds). Prints a markdown
 table: cmd->odometry latency p50/p95/max, the controller tick's blocking time p50/p95, and the
 age of the newest odometry when a tick starts (streaming; polled data is fresh but costs the
-blocking time). Bounded run time: about 2 x seconds per delay plus start-up.
+blocking time). Bounded run time: about 3 x seconds per delay plus start-up.
 """
 
 from __future__ import annotations
@@ -46,8 +52,17 @@ if str(ROOT) not in sys.path:
 
 from tests.support.procs import managed_process  # noqa: E402
 
+from hal.khepera4 import STREAM_PERIODS_MS  # noqa: E402
+
 AGENT = ROOT / "agent" / "build" / "khepera-agent"
-READY = re.compile(r"^khepera-agent ready: protocol \d+, tcp [0-9.]+:(\d+)")
+READY = re.compile(r"^khepera-agent ready: protocol (\d+), tcp [0-9.]+:(\d+)")
+#: mode -> (agent protocol revision, encoder letter or None for streaming, the aux reads every 0.5 s)
+MODES = {
+    "revision 1, polled": (1, "H", ("N", "V")),
+    "revision 2, streaming": (2, None, ("V,0", "V,5", "V,6")),
+    "revision 2, polled": (2, "R", ("N", "G", "V,0", "V,5", "V,6")),
+}
+AUX_EVERY = 25  # ticks: 0.5 s at 50 Hz, the backend's aux_period_s
 
 
 def pct(values: list[float], q: float) -> float:
@@ -147,13 +162,18 @@ class Link:
 
 
 def run_mode(port: int, mode: str, seconds: float) -> dict[str, list[float]]:
+    revision, enc, aux = MODES[mode]
     link = Link(port)
     lat, block, age = [], [], []
     try:
-        assert link.cmd("Y")[1].startswith("y,2")
+        if revision == 2:
+            assert link.cmd("Y")[1].startswith("y,2")
+        else:
+            assert link.cmd("B")[1].startswith("b,1,")
         assert link.cmd("C")[1] == "c"
-        if mode == "streaming":
-            assert link.cmd("W,1,10,0,0")[1] == "w,10,0,0"
+        if enc is None:
+            periods = ",".join(map(str, STREAM_PERIODS_MS))
+            assert link.cmd(f"W,1,{periods}")[1] == f"w,{periods}"
         period, speed, k = 0.02, 200, 0
         rng = random.Random(7)
         next_tick = time.monotonic()
@@ -169,17 +189,23 @@ def run_mode(port: int, mode: str, seconds: float) -> dict[str, list[float]]:
             if k % 10 == 0:
                 speed = 500 - speed
                 pending = (t0, speed)
-            if mode == "polled":
+            if enc is not None:
                 link.cmd(f"D,{speed},{speed}")
-                link.cmd("R")
+                link.cmd(enc)
                 t_e, e = link.cmd("E")
                 if pending and int(e.split(",")[1]) == pending[1]:
                     lat.append(t_e - pending[0])
                     pending = None
+                if k % AUX_EVERY == 0:
+                    for line in aux:
+                        link.cmd(line)
             else:
                 if link.odom:
                     age.append(t0 - link.odom[-1][0])
                 link.sock.sendall(f"D,{speed},{speed}\n".encode())
+                if k % AUX_EVERY == 0:  # the backend reads the battery with requests, streaming or not
+                    for line in aux:
+                        link.sock.sendall(f"{line}\n".encode())
                 while not link.replies.empty():
                     link.replies.get_nowait()
                 if pending:  # completed later, from the reader's arrival stamps
@@ -208,17 +234,22 @@ def main() -> int:
     subprocess.run(["make", "-s", "-C", str(ROOT / "agent")], check=True)
     env = {"KH4FAKE_I2C_US": str(args.i2c_us)}
     rows = []
-    with managed_process([str(AGENT), "--port", "0"], READY, env=env) as proc:
-        port = int(proc.ready_match.group(1))
+    with managed_process([str(AGENT), "--port", "0", "--protocol", "1"], READY, env=env) as rev1, \
+            managed_process([str(AGENT), "--port", "0"], READY, env=env) as rev2:
+        ports = {}
+        for proc in (rev1, rev2):
+            ports[int(proc.ready_match.group(1))] = int(proc.ready_match.group(2))
+        assert sorted(ports) == [1, 2], ports
         for delay in [float(d) for d in args.delays.split(",")]:
-            relay = DelayRelay(port, delay / 1000.0) if delay > 0 else None
-            try:
-                for mode in ("polled", "streaming"):
+            for mode, (revision, _enc, _aux) in MODES.items():
+                port = ports[revision]
+                relay = DelayRelay(port, delay / 1000.0) if delay > 0 else None
+                try:
                     r = run_mode(relay.port if relay else port, mode, args.seconds)
                     rows.append((delay, mode, r))
-            finally:
-                if relay:
-                    relay.close()
+                finally:
+                    if relay:
+                        relay.close()
     ms = lambda v: f"{v * 1000:.2f} ms"  # noqa: E731
     print(f"- command: `.venv/bin/python bench/bench_agent_latency.py --seconds {args.seconds:g} "
           f"--delays {args.delays} --i2c-us {args.i2c_us}`")

@@ -11,7 +11,7 @@ thread).
 Pick one from a URL with :func:`transport_from_url`:
 ``tcp://HOST:PORT``, ``serial:///dev/ttyUSB0?baud=115200``, a device path, or any pyserial URL
 (``loop://``, ``socket://HOST:PORT``, ``rfc2217://...``, ``spy://...``). The dialect prefix
-(``kh4server+tcp://...``) and the URL options (``?stream=1``) are the backend's:
+(``kh4server+tcp://...``) and the URL options (``?stream=0``, ``?rev=1``) are the backend's:
 :func:`hal.khepera4.parse_robot_url` strips them first.
 
 Stream lines (``@...``, the agent's streaming mode) are never taken for replies: with a

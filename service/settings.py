@@ -98,8 +98,9 @@ class Settings(BaseSettings):
     # -- robot / HAL -----------------------------------------------------------------------
     hal: Literal["sim", "khepera4"] = Field("sim", description="HAL backend")
     robot_url: str = Field(
-        DEFAULT_ROBOT_URL, description="khepera4: the robot's URL: our agent (tcp://HOST:PORT[?stream=1], "
-        "serial:///dev/DEVICE) or K-Team's stock server (kh4server+tcp://HOST:PORT, kh4server+serial:///dev/DEVICE)")
+        DEFAULT_ROBOT_URL, description="khepera4: the robot's URL: our agent (tcp://HOST:PORT[?stream=0][&rev=1|2], "
+        "serial:///dev/DEVICE; revision 2 streams by default, revision 1 is detected and polled) or K-Team's stock "
+        "server (kh4server+tcp://HOST:PORT, kh4server+serial:///dev/DEVICE)")
     accept_no_deadman: bool = Field(
         False, description="khepera4: drive K-Team's stock kh4server over a network link (kh4server+tcp://) although "
         "it has no deadman: if the service dies or the link drops, the wheels keep turning")

@@ -128,7 +128,7 @@ def test_encode_replies():
     with pytest.raises(ProtocolError):
         encode_reply("b", 256)
     with pytest.raises(ProtocolError):
-        encode_reply("h", 1, 2)  # revision 1's encoder reply is gone
+        encode_reply("h", 1, 2)  # revision 1's encoder reply: only with dialect="rev1"
 
 
 # -- parsing replies ------------------------------------------------------------------------

@@ -448,7 +448,7 @@ def test_random_and_malformed_lines(agent_bin, tmp_path, transport, revision):
     """1,000 random and malformed lines: one reply per line, in order, errors as `$,reason`
     (revision 1: `z,reason`, LF endings), the agent stays up and nothing moves."""
     lines = fuzz_lines(1000, seed={("tcp", 2): 11, ("serial", 2): 12}.get((transport, revision), 13), revision=revision)
-    with link(agent_bin, tmp_path, transport, "--protocol", str(revision)) as (agent, c):
+    with link(agent_bin, tmp_path, transport, *(["--protocol", "1"] if revision == 1 else [])) as (agent, c):
         if revision == 2:
             assert c.cmd("Y").startswith("y,2")
         else:

@@ -68,7 +68,7 @@ def _mission(client, speed=500.0):
 def test_service_drives_table1_through_the_real_agent(agent_bin, tmp_path, revision):  # noqa: F811
     """The same ``tcp://`` URL for both: the backend tells the revisions apart by the hello."""
     prefix = _prefix()
-    with _agent_at_start(agent_bin, tmp_path, "--protocol", str(revision)) as agent, \
+    with _agent_at_start(agent_bin, tmp_path, *(["--protocol", "1"] if revision == 1 else [])) as agent, \
             start_service(str(tmp_path / "a.db"), _alone(), [*prefix, "--hal", "khepera4", "--robot-url",
                                                         f"tcp://127.0.0.1:{agent.port}", "--initial-pose",
                                                         POSE]) as (service, url, zport), \

@@ -438,8 +438,6 @@ class Khepera4Backend(PollingBackend):
         line = t.request(encode_command("B", dialect="rev1"))
         try:
             protocol, firmware = parse_reply(line, "b", "rev1")
-        except AgentError:
-            raise
         except ProtocolError as exc:
             raise RobotDisconnected(
                 f"the robot answers B with {line.strip()[:32]!r}, not revision 1's b,1,<firmware>: drop rev=1 "

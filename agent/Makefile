@@ -1,4 +1,4 @@
-# khepera-agent: the Khepera IV agent (protocol revision 2). See docs/real-robot.md.
+# khepera-agent: the Khepera IV agent (protocol revision 2; revision 1 with --protocol 1). See docs/real-robot.md.
 #
 #   make              host build against the fake board (agent/fake), build/khepera-agent
 #   make asan         the same with -fsanitize=address,undefined, build/khepera-agent-asan

@@ -38,6 +38,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -209,6 +210,9 @@ class ControlLoop:
         self._next_perception = 0.0
         self._map_obstacles: tuple[int, list] | None = None
         self.contacts_seen = 0
+        #: the replannings of the runs (issue 12) go to this one thread, off the control tick: a
+        #: planning around tens of sensed circles takes 5-30 ms, more than a 50 Hz period
+        self.replan_executor = ThreadPoolExecutor(1, thread_name_prefix="replan")
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -223,6 +227,7 @@ class ControlLoop:
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
+        self.replan_executor.shutdown(wait=False, cancel_futures=True)
 
     @property
     def alive(self) -> bool:

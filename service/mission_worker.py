@@ -157,7 +157,7 @@ class MissionWorker:
                                  predict=s.latency_compensation),
                 robot=self.robot, world=world, clock=self.loop.clock, back_out=move,
                 # dynamic worlds: perception, replanning, the safety monitor, waiting / blocked
-                block_timeout_s=block_timeout_s,
+                block_timeout_s=block_timeout_s, replan_executor=self.loop.replan_executor,
                 **dynamic_parts(world, goal, planner, self.robot, margin, speed, s.accel_mm_s2, tolerance).kwargs(),
             )
             rec.state = _S.RUNNING

@@ -131,6 +131,11 @@ class Replanner:
             self._poly_ref = reference
         return self._poly
 
+    def prepare(self, reference: Reference) -> None:
+        """Sample ``reference`` for :meth:`conflicts` now (a replanning off the control tick does
+        it in its thread, so the first conflict check on the new path costs the tick nothing)."""
+        self._polyline(reference)
+
     def sweep(self, ob: SensedObstacle) -> tuple[tuple[float, float], tuple[float, float]]:
         """The obstacle's centre now and at the end of the horizon (equal when static)."""
         c = ob.center

@@ -170,6 +170,7 @@ class MissionRun:
         standoff_mm: float = 120.0,
         standoff_speed_mm_s: float = 60.0,
         contact_fault_mm_s: float = 1.0,
+        replan_executor: Any = None,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -235,6 +236,12 @@ class MissionRun:
         self._seen_version = -1
         self._blocked_since: float | None = None
         self._block_reason = ""
+        #: where replannings run: None, in the tick (deterministic: the offline runs); an executor
+        #: (``submit(fn) -> Future``; the service's one replanning thread), off the tick: the
+        #: tick goes on with the current reference (the safety layer still acts) and switches
+        #: to the new one at the first tick after the planning ended
+        self.replan_executor = replan_executor
+        self._pending: tuple | None = None  # (future, trigger stamp, submitted at, hits, sensed)
         self._ir_stamp: float | None = None
         self._us_stamp: float | None = None
         self._v_eff = 0.0
@@ -308,6 +315,19 @@ class MissionRun:
         per, rp = self.perception, self.replanner
         if per is None or rp is None:
             return
+        if self._pending is not None:
+            fut, trigger, submitted, hits, sensed = self._pending
+            if not fut.done():
+                return  # one replanning at a time; the current reference goes on meanwhile
+            self._pending = None
+            try:
+                r = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a planning that raised: no path this time
+                self.waiting = True
+                self._block_reason = f"the replanning failed: {type(exc).__name__}: {exc}"
+            else:
+                self._apply_replan(r, now, pose, trigger, hits, sensed, now - submitted)
+            return
         changed = per.version != self._seen_version
         if self.waiting:
             if not changed and now - self._last_try < rp.wait_period_s:
@@ -336,18 +356,37 @@ class MissionRun:
         rp = self.replanner
         assert rp is not None
         self._last_try = now
+        if self.replan_executor is not None:
+            start = (float(pose[0]), float(pose[1]), float(pose[2]))
+
+            def job():
+                r = rp.replan(start, sensed, speed)
+                if r.ok and r.reference is not None:
+                    rp.prepare(r.reference)  # the conflict check's sampling, off the tick too
+                return r
+
+            self._pending = (self.replan_executor.submit(job), trigger, now, tuple(hits), tuple(sensed))
+            return
         r = rp.replan(pose, sensed, speed)
+        self._apply_replan(r, now, pose, trigger, hits, sensed, None)
+
+    def _apply_replan(self, r, now: float, pose, trigger: float, hits, sensed, elapsed: float | None) -> None:
+        """Take a replanning's result at ``now``. ``elapsed``: None when it was planned in this
+        tick (the first command on it goes out after ``plan_time_ms``), else how long ago it was
+        submitted (s): the new reference, which starts where the robot was then, is entered that
+        far in (the robot drove on meanwhile) and the latency is the sensor sample to this tick."""
         if r.ok and r.reference is not None:
             self._done_before += self.reference.nearest_s(pose[0], pose[1], hint=self.progress_s)
             self.progress_s = 0.0
             self.reference = r.reference
-            self._ref_t = 0.0
+            self._ref_t = 0.0 if elapsed is None else max(elapsed, 0.0)
             self._rate = 1.0
             self.replans += 1
             self.waiting = False
             self.goal_checker.reset()
             self.new_paths.append(r.document)
-            self.replan_latencies_ms.append(max(now - trigger, 0.0) * 1e3 + r.plan_time_ms)
+            extra = r.plan_time_ms if elapsed is None else 0.0
+            self.replan_latencies_ms.append(max(now - trigger, 0.0) * 1e3 + extra)
         else:
             if not self.waiting:
                 self.waiting = True

@@ -1,0 +1,132 @@
+"""Replanning off the control tick (issue 12, "everything runs inside the fixed-rate loop's
+budget"): a :class:`nav.mission.MissionRun` given a ``replan_executor`` (the service's replanning
+thread) submits the planning and keeps ticking on the current reference; the first tick after the
+planning ended switches to the new path, entered where the robot has got to meanwhile, and counts
+the latency from the triggering sensor sample to that tick. Without an executor (the offline
+runs) it plans in the tick, as before. ManualClock; the executor is a gate the test opens."""
+
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+
+from nav.clock import ManualClock
+from nav.mission import GoalChecker, MissionRun, Replanner, RobotSample, mission_controller
+from nav.perception import Perception
+from nav.segments import Line
+from nav.tracking.reference import Reference
+from nav.world import Bounds, Map
+
+KNOWN = Map.build([], Bounds(-1000, -1500, 4000, 1500))
+GOAL = (3000.0, 0.0)
+
+
+class Gate:
+    """An executor whose jobs run when the test says so (``release``)."""
+
+    def __init__(self) -> None:
+        self.jobs: list = []
+
+    def submit(self, fn) -> Future:
+        f: Future = Future()
+        self.jobs.append((fn, f))
+        return f
+
+    def release(self) -> None:
+        for fn, f in self.jobs:
+            try:
+                f.set_result(fn())
+            except Exception as exc:  # noqa: BLE001
+                f.set_exception(exc)
+        self.jobs.clear()
+
+
+def _run(executor=None):
+    clock = ManualClock()
+    ref = Reference([Line((0.0, 0.0), (3000.0, 0.0))], cruise_speed_mm_s=200.0, start_point=(0.0, 0.0), heading=0.0)
+    per = Perception(KNOWN, static_timeout_s=100.0)
+    rp = Replanner(KNOWN, GOAL, margin_mm=20.0)
+    run = MissionRun("m", ref, mission_controller("smc", 200.0), GOAL, goal_checker=GoalChecker(), world=KNOWN,
+                     clock=clock, perception=per, replanner=rp, replan_executor=executor)
+    return run, clock
+
+
+def _drive(run, clock, ticks, seen_at=None):
+    """Ticks with the robot exactly on the reference; an ultrasonic return from a box 1 m ahead on
+    the path at ``seen_at`` (s). Returns the commands."""
+    out = []
+    for _ in range(ticks):
+        now = clock.monotonic()
+        st = run.last.refstate or run.reference.sample(0.0)
+        if seen_at is not None and abs(now - seen_at) < 1e-9:
+            run.feed_ultrasonic(now, [None, None, 1000.0 - 70.4 - st.x, None, None])
+        out.append(run.tick(RobotSample((st.x, st.y, st.theta), (st.v, st.w), now), now))
+        clock.advance(0.02)
+    return out
+
+
+def test_in_the_tick_without_an_executor():
+    run, clock = _run()
+    _drive(run, clock, 30)
+    _drive(run, clock, 1, seen_at=clock.monotonic())
+    assert run.replans == 1 and len(run.new_paths) == 1
+    # the latency counts the planning itself (the command on the new path left after it)
+    assert run.replan_latencies_ms[0] > 0.0
+
+
+def test_off_the_tick_the_old_reference_goes_on_then_the_new_one_is_taken():
+    gate = Gate()
+    run, clock = _run(gate)
+    _drive(run, clock, 30)
+    old = run.reference
+    trigger = clock.monotonic()
+    cmds = _drive(run, clock, 1, seen_at=trigger)
+    assert len(gate.jobs) == 1 and run.replans == 0  # submitted, not waited for
+    assert min(cmds[0]) > 50.0  # the robot drives on meanwhile (the box is 1 m away)
+    cmds = _drive(run, clock, 4)  # the planning takes 4 ticks: no second one is started
+    assert len(gate.jobs) == 1 and run.reference is old and min(min(c) for c in cmds) > 50.0
+    gate.release()
+    taken = clock.monotonic()
+    x_before = run.last.pose[0]
+    _drive(run, clock, 1)
+    assert run.replans == 1 and run.reference is not old and len(run.new_paths) == 1
+    assert run.new_paths[0]["source"] == "replan"
+    # the latency: the triggering sample to the first command on the new path, this tick
+    assert abs(run.replan_latency_ms()["max"] - (taken - trigger) * 1e3) < 1e-6
+    # the new reference starts where the robot was at the submission; it is entered 5 ticks in,
+    # where the robot has got to (no step back of the reference, no jump of the command)
+    ref_x = run.last.ref[0]
+    assert abs(ref_x - x_before) < 10.0, (ref_x, x_before)
+    # and the conflict check's sampling of the new path was made in the planning's thread
+    assert run.replanner._poly_ref is run.reference  # noqa: SLF001
+
+
+def test_a_planning_that_raises_off_the_tick_makes_the_robot_wait():
+    gate = Gate()
+    run, clock = _run(gate)
+    _drive(run, clock, 30)
+    _drive(run, clock, 1, seen_at=clock.monotonic())
+
+    def boom(*a, **kw):
+        raise RuntimeError("planner exploded")
+
+    run.replanner.replan = boom
+    gate.release()
+    cmds = _drive(run, clock, 2)
+    assert run.waiting and run.replans == 0
+    assert "planner exploded" in run._block_reason  # noqa: SLF001
+    assert cmds[-1] == (0.0, 0.0)
+
+
+def test_a_thread_pool_works_as_the_executor():
+    with ThreadPoolExecutor(1) as pool:
+        run, clock = _run(pool)
+        _drive(run, clock, 30)
+        _drive(run, clock, 1, seen_at=clock.monotonic())
+        for _ in range(200):
+            if run.replans:
+                break
+            _drive(run, clock, 1)
+            import time
+
+            time.sleep(0.005)
+        assert run.replans == 1

@@ -113,7 +113,7 @@ def _pct(v: list[float], q: float) -> float:
 
 
 def one_run(name: str, world: dict, known: dict, clusters: int, hz: float, speed: float, max_s: float,
-            tmp: str) -> dict:
+            tmp: str, replan_in: str = "process") -> dict:
     import httpx
     import zenoh
 
@@ -127,7 +127,7 @@ def one_run(name: str, world: dict, known: dict, clusters: int, hz: float, speed
         zport = free_port()
     sim_cmd = sim_robot_cmd(sim_port, ["--world", str(wfile), "--pose", ",".join(map(str, START)), "--noise-seed", "1"])
     svc = service_cmd(http, zport, str(Path(tmp) / f"{name}.db"), [f"tcp/127.0.0.1:{sim_port}"],
-                      ["--control-hz", f"{hz:g}", "--max-speed", f"{max(speed, 800.0):g}"])
+                      ["--control-hz", f"{hz:g}", "--max-speed", f"{max(speed, 800.0):g}", "--replan-in", replan_in])
     # the same service, started through this file (synthetic clusters when asked; 0: none)
     svc = [svc[0], str(Path(__file__).resolve()), "--service-child", str(clusters), "--", *svc[3:]]
     counts: list[tuple[int, int]] = []
@@ -181,7 +181,7 @@ def one_run(name: str, world: dict, known: dict, clusters: int, hz: float, speed
     with lock:
         n = [a for a, _ in counts]
         moving = [b for _, b in counts]
-    return {"name": name, "mission": doc, "stats": stats, "window_s": window, "clusters": n, "moving": moving,
+    return {"name": name, "replan_in": replan_in, "mission": doc, "stats": stats, "window_s": window, "clusters": n, "moving": moving,
             "load": (load0, load1)}
 
 
@@ -197,24 +197,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clusters", type=int, default=40, help="synthetic static clusters added (default 40)")
     ap.add_argument("--max-s", type=float, default=90.0, help="cancel a mission after this long (default 90 s)")
     ap.add_argument("--only", choices=("dynamic", "static"), default=None, help="run one of the two only")
+    ap.add_argument("--replan-in", default="process,tick",
+                    help="the service's --replan-in for the dynamic run, comma-separated for several runs "
+                         "(default process,tick: off the tick in a worker process, and in the tick as before)")
     args = ap.parse_args(argv)
     busy = busy_world()
     hall = {k: busy[k] for k in ("name", "bounds")}
     runs = []
     with tempfile.TemporaryDirectory(prefix="bench-loop-dyn-") as tmp:
         if args.only in (None, "dynamic"):
-            runs.append(one_run("dynamic", busy, {**hall, "obstacles": []}, args.clusters, args.hz, args.speed,
-                                args.max_s, tmp))
+            for mode in args.replan_in.split(","):
+                runs.append(one_run(f"dynamic-{mode}", busy, {**hall, "obstacles": []}, args.clusters, args.hz,
+                                    args.speed, args.max_s, tmp, mode))
         if args.only in (None, "static"):
             static = {**hall, "name": "busy-hall-static", "obstacles": [], "movers": []}
             runs.append(one_run("static", static, {**hall, "obstacles": []}, 0, args.hz, args.speed, args.max_s,
-                                tmp))
+                                tmp, args.replan_in.split(",")[0]))
     print(f"## Control loop in the service, busy dynamic world vs static peer ({args.hz:g} Hz, "
           f"{args.speed:g} mm/s; {platform.processor() or platform.machine()}, {os.cpu_count()} cores)\n")
-    print("| run | mission | time (s) | replans | replan latency p50 / p99 (ms) | sensed clusters median / max "
+    print("| run | replan in | mission | time (s) | replans | replan latency p50 / p99 (ms) | sensed clusters median / max "
           "(moving, median) | ticks | period p50 / p99 / max (ms) | work p50 / p99 / max (ms) | overruns | "
           "missed deadlines | load avg (1 min) start / end |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in runs:
         d, st = r["mission"], r["stats"]
         res = d.get("result") or {}
@@ -222,17 +226,22 @@ def main(argv: list[str] | None = None) -> int:
         code = (d.get("error") or {}).get("code")
         cl = r["clusters"]
         pm, wm = st["period_ms"] or {}, st["work_ms"] or {}
-        print(f"| {r['name']} | {d['state']}{'/' + code if code else ''} | {res.get('time_s', float('nan')):.1f} | "
+        print(f"| {r['name']} | {r['replan_in']} | {d['state']}{'/' + code if code else ''} | {res.get('time_s', float('nan')):.1f} | "
               f"{res.get('replans', 0)} | {lat.get('p50', '-')} / {lat.get('p99', '-')} | "
               f"{statistics.median(cl) if cl else 0:g} / {max(cl) if cl else 0} "
               f"({statistics.median(r['moving']) if cl else 0:g}) | {st['ticks']} | "
               f"{pm.get('p50', float('nan')):.2f} / {pm.get('p99', float('nan')):.2f} / {pm.get('max', float('nan')):.2f} | "
               f"{wm.get('p50', float('nan')):.3f} / {wm.get('p99', float('nan')):.3f} / {wm.get('max', float('nan')):.3f} | "
               f"{st['overruns']} | {st['missed_deadlines_total']} | {r['load'][0][0]:.2f} / {r['load'][1][0]:.2f} |")
-    if len(runs) == 2:
-        a, b = runs[0]["stats"], runs[1]["stats"]
+    print(f"\ncontrol thread scheduling: {runs[0]['stats'].get('scheduling')}; GC in the control loop: "
+          f"{runs[0]['stats'].get('gc')}")
+    peer = next((r for r in runs if r["name"] == "static"), None)
+    for r in runs:
+        if r is peer or peer is None:
+            continue
+        a, b = r["stats"], peer["stats"]
         if a["work_ms"] and b["work_ms"]:
-            print(f"\nratio dynamic / static: work p99 {a['work_ms']['p99'] / max(b['work_ms']['p99'], 1e-9):.1f}x, "
+            print(f"\nratio {r['name']} / static: work p99 {a['work_ms']['p99'] / max(b['work_ms']['p99'], 1e-9):.1f}x, "
                   f"work max {a['work_ms']['max'] / max(b['work_ms']['max'], 1e-9):.1f}x, period p99 "
                   f"{a['period_ms']['p99'] / max(b['period_ms']['p99'], 1e-9):.2f}x")
     return 0

@@ -456,7 +456,7 @@ def _start(settings: Settings, backend: RobotInterface | None, zenoh_enabled: bo
         bus.watch(hal.controller_id if isinstance(hal, Arbitrated) else settings.controller_id, alarms)
         loop_cb = LoopCallbacks()
         loop = ControlLoop(hal, settings.control_hz, settings.stale_s, loop_cb, rt_priority=settings.rt_priority,
-                           manage_gc=settings.loop_gc, alarms=alarms)
+                           manage_gc=settings.loop_gc, alarms=alarms, replan_in=settings.replan_in)
         writer = StoreWriter(store)
         maps = MapRegistry(store, settings.map_limits())
         recorder, tee = _start_recorder(settings, session, keys, maps, bus)

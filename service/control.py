@@ -38,7 +38,6 @@ import logging
 import math
 import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,6 +48,7 @@ from hal.base import HalError, RobotInterface, RobotState, WheelCommand
 from nav.clock import SYSTEM_CLOCK, Clock
 from nav.mission import MissionRun, Outcome, RobotSample, RunConfig
 from service.alarms import AlarmBoard, MotionWatch
+from service.replan_pool import ReplanPool
 
 # MissionRun, Outcome and RunConfig live in nav.mission (re-exported for the service's modules)
 __all__ = ["ControlLoop", "LoopCallbacks", "LoopStats", "MissionRun", "Outcome", "RunConfig", "robot_sample"]
@@ -170,6 +170,7 @@ class ControlLoop:
         alarms: AlarmBoard | None = None,
         hold_period_s: float | None = 0.1,
         clock: Clock = SYSTEM_CLOCK,
+        replan_in: str = "process",
     ) -> None:
         if not (0.0 < control_hz <= 1000.0):
             raise ValueError(f"control_hz must be in (0, 1000], got {control_hz!r}")
@@ -210,9 +211,12 @@ class ControlLoop:
         self._next_perception = 0.0
         self._map_obstacles: tuple[int, list] | None = None
         self.contacts_seen = 0
-        #: the replannings of the runs (issue 12) go to this one thread, off the control tick: a
-        #: planning around tens of sensed circles takes 5-30 ms, more than a 50 Hz period
-        self.replan_executor = ThreadPoolExecutor(1, thread_name_prefix="replan")
+        #: the replannings of the runs (issue 12) run off the control tick, in one worker process
+        #: (service.replan_pool: a planning around tens of sensed circles takes 5-30 ms, more
+        #: than a 50 Hz period); None: in the tick (``replan_in="tick"``)
+        if replan_in not in ("process", "thread", "tick"):
+            raise ValueError(f"replan_in must be 'process', 'thread' or 'tick', got {replan_in!r}")
+        self.replan_executor = ReplanPool(replan_in) if replan_in != "tick" else None
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -227,7 +231,8 @@ class ControlLoop:
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
-        self.replan_executor.shutdown(wait=False, cancel_futures=True)
+        if self.replan_executor is not None:
+            self.replan_executor.shutdown(wait=False)
 
     @property
     def alive(self) -> bool:

@@ -158,6 +158,9 @@ class Settings(BaseSettings):
         0.5, gt=0, le=100, description="Python thread switch interval (the control thread's GIL latency)"
     )
     state_hz: float = Field(5.0, ge=2, le=50, description="rate of mission/state publications while running")
+    replan_in: Literal["process", "thread", "tick"] = Field(
+        "process", description="where replannings around sensed obstacles run: a worker process (default: "
+        "off the control tick, no GIL shared with it), a thread of the service, or in the control tick")
 
     # -- map limits ------------------------------------------------------------------------
     # what the planners answer within 2 s and 300 MB on a 2-core machine (bench/bench_limits.py,
@@ -386,6 +389,8 @@ _FLAGS: list[tuple[str, str, dict]] = [
                                       "help": "real-time priority of the control thread, 0 = off (10)"}),
     ("--python-gc", "loop_gc", {"action": "store_const", "const": False,
                                 "help": "leave Python's garbage collection automatic (default: between control ticks)"}),
+    ("--replan-in", "replan_in", {"choices": ("process", "thread", "tick"),
+                                  "help": "where replannings run: process (default), thread, tick"}),
     ("--trace-hz", "trace_hz", {"type": float, "metavar": "HZ", "help": "stored trace rate (10)"}),
     ("--state-hz", "state_hz", {"type": float, "metavar": "HZ", "help": "mission/state rate while running (5)"}),
     ("--max-obstacles", "max_obstacles", {"type": int, "metavar": "N", "help": "map limit (2000)"}),

@@ -26,9 +26,9 @@ class Gate:
     def __init__(self) -> None:
         self.jobs: list = []
 
-    def submit(self, fn) -> Future:
+    def submit(self, fn, *args) -> Future:
         f: Future = Future()
-        self.jobs.append((fn, f))
+        self.jobs.append((lambda: fn(*args), f))
         return f
 
     def release(self) -> None:
@@ -130,3 +130,34 @@ def test_a_thread_pool_works_as_the_executor():
 
             time.sleep(0.005)
         assert run.replans == 1
+
+
+def test_the_service_pool_plans_in_a_worker_process_the_same_path_as_in_the_tick():
+    from service.replan_pool import ReplanPool
+
+    sync, clock = _run()
+    _drive(sync, clock, 30)
+    _drive(sync, clock, 1, seen_at=clock.monotonic())
+    assert sync.replans == 1
+    pool = ReplanPool("process")
+    try:
+        pool.start()
+        run, clock = _run(pool)
+        _drive(run, clock, 30)
+        _drive(run, clock, 1, seen_at=clock.monotonic())
+        import time
+
+        deadline = time.monotonic() + 60.0  # the worker is spawned and warmed up first
+        while not run.replans and time.monotonic() < deadline:
+            time.sleep(0.01)
+            _drive(run, clock, 1)
+        assert run.replans == 1
+        # the same planning (a copy of the replanner in the worker): the same new path, up to what
+        # the planner's wall-clock budget let it refine
+        a, b = run.new_paths[0]["polyline"], sync.new_paths[0]["polyline"]
+        assert a[0] == b[0] and a[-1] == b[-1]
+        assert abs(run.reference.length_mm - sync.reference.length_mm) < 0.02 * sync.reference.length_mm
+        assert run.replanner._poly_ref is run.reference  # noqa: SLF001 - the sampling came back too
+        assert len(run.replanner._poly) > 10  # noqa: SLF001
+    finally:
+        pool.shutdown()

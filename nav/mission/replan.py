@@ -136,6 +136,22 @@ class Replanner:
         it in its thread, so the first conflict check on the new path costs the tick nothing)."""
         self._polyline(reference)
 
+    def __getstate__(self) -> dict:
+        # a copy for another process (a replanning off the tick) leaves the sampling cache out
+        state = dict(self.__dict__)
+        state["_poly_ref"], state["_poly"] = None, np.zeros((0, 3))
+        return state
+
+    def prepare(self, reference: Reference) -> np.ndarray:
+        """The (s, x, y) sampling of ``reference`` that :meth:`conflicts` uses, made now (a
+        replanning off the control tick makes it in its own thread or process)."""
+        return self._polyline(reference)
+
+    def adopt(self, reference: Reference, poly: np.ndarray) -> None:
+        """Take the sampling of ``reference`` made by :meth:`prepare` elsewhere (a copy of this
+        replanner in another process): the first conflict check on it costs the tick nothing."""
+        self._poly_ref, self._poly = reference, np.asarray(poly, dtype=float)
+
     def sweep(self, ob: SensedObstacle) -> tuple[tuple[float, float], tuple[float, float]]:
         """The obstacle's centre now and at the end of the horizon (equal when static)."""
         c = ob.center

@@ -36,7 +36,7 @@ if TYPE_CHECKING:  # the dynamic-world parts (given at construction; None: the s
     from nav.mission.safety import SafetyMonitor, SafetyVerdict
     from nav.perception import Perception
 
-__all__ = ["MissionRun", "Outcome", "RobotSample", "RunConfig", "TickSample", "mission_controller",
+__all__ = ["MissionRun", "Outcome", "replan_job", "RobotSample", "RunConfig", "TickSample", "mission_controller",
            "mission_reference"]
 
 
@@ -137,6 +137,16 @@ def mission_controller(name: "str | Controller", speed_mm_s: float, robot: Robot
         k0 = SMCParams().k0 * 200.0 / max(float(speed_mm_s), 200.0)
         return SlidingModeController(robot=robot, k0=k0)
     return make_controller(name, robot)
+
+
+def replan_job(replanner: "Replanner", start: tuple[float, float, float], sensed: tuple, speed_mm_s: float):
+    """One replanning off the control tick (what :class:`MissionRun` submits to its
+    ``replan_executor``; a module-level function, so that a process pool can run it on a copy of
+    the replanner): the :class:`~nav.mission.replan.Replan` and, when it found a path, the conflict
+    check's sampling of the new reference (:meth:`Replanner.prepare`), else None."""
+    r = replanner.replan(start, sensed, speed_mm_s)
+    poly = replanner.prepare(r.reference) if r.ok and r.reference is not None else None
+    return r, poly
 
 
 class MissionRun:
@@ -321,11 +331,13 @@ class MissionRun:
                 return  # one replanning at a time; the current reference goes on meanwhile
             self._pending = None
             try:
-                r = fut.result()
+                r, poly = fut.result()
             except Exception as exc:  # noqa: BLE001 - a planning that raised: no path this time
                 self.waiting = True
                 self._block_reason = f"the replanning failed: {type(exc).__name__}: {exc}"
             else:
+                if poly is not None:
+                    rp.adopt(r.reference, poly)  # the conflict check's sampling, made off the tick
                 self._apply_replan(r, now, pose, trigger, hits, sensed, now - submitted)
             return
         changed = per.version != self._seen_version
@@ -358,14 +370,8 @@ class MissionRun:
         self._last_try = now
         if self.replan_executor is not None:
             start = (float(pose[0]), float(pose[1]), float(pose[2]))
-
-            def job():
-                r = rp.replan(start, sensed, speed)
-                if r.ok and r.reference is not None:
-                    rp.prepare(r.reference)  # the conflict check's sampling, off the tick too
-                return r
-
-            self._pending = (self.replan_executor.submit(job), trigger, now, tuple(hits), tuple(sensed))
+            fut = self.replan_executor.submit(replan_job, rp, start, tuple(sensed), float(speed))
+            self._pending = (fut, trigger, now, tuple(hits), tuple(sensed))
             return
         r = rp.replan(pose, sensed, speed)
         self._apply_replan(r, now, pose, trigger, hits, sensed, None)

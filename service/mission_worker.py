@@ -119,8 +119,6 @@ class MissionWorker:
         except DomainError as exc:
             self._fail(mid, "robot_lost", exc.message)
             return
-        if self.loop.replan_executor is not None:
-            self.loop.replan_executor.start()  # warm (started, planned once) before the first replanning
         start = (state.x, state.y)
         # a start within the margin of an obstacle or a bound (touching it): a short straight
         # move out first, then the path planned from its end (docs/reliability.md, "Contact")

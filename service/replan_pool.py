@@ -10,11 +10,13 @@ priority wins). The job (:func:`nav.mission.run.replan_job`) gets a pickled copy
 replanner, the sensed obstacles and the start; the result (the new reference, its Path document,
 the conflict check's sampling) comes back pickled (~0.5 ms each way, in the pool's own threads).
 
-The process is started on first use (spawned, never forked from the multi-threaded service) and
-warmed up (imports, a first planning) before any mission's replanning. If it dies, the next
-submission starts a new one; a job submitted in between fails (the run then waits and tries
-again, as after a planning with no path). ``mode="thread"`` runs the jobs in one thread instead
-(``--replan-in thread``; ``tick`` leaves replanning in the tick, the offline behaviour).
+The process is started on the first replanning (spawned, never forked from the multi-threaded
+service; a mission that never replans costs nothing) and warmed up (imports, a first planning);
+until it is warm (about a second) the jobs run in a thread, so the first replanning does not wait
+for it. If it dies, the next submission starts a new one; a job submitted in between fails (the
+run then waits and tries again, as after a planning with no path). ``mode="thread"`` runs every
+job in the thread (``--replan-in thread``; ``tick`` leaves replanning in the tick, the offline
+behaviour).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import threading
-from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
 log = logging.getLogger(__name__)
@@ -49,41 +51,62 @@ class ReplanPool:
             raise ValueError(f"ReplanPool: mode must be 'process' or 'thread', got {mode!r}")
         self.mode = mode
         self._lock = threading.Lock()
-        self._pool: Executor | None = None
+        self._pool: ProcessPoolExecutor | None = None
+        self._warm: Future | None = None
+        self._thread: ThreadPoolExecutor | None = None
         self.restarts = 0
+        self.in_thread = 0  # jobs run in the thread (thread mode, or the process not warm yet)
+        self.in_process = 0
         self.closed = False
 
-    def _make(self) -> Executor:
-        if self.mode == "thread":
-            return ThreadPoolExecutor(1, thread_name_prefix="replan")
-        pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-        pool.submit(warm_up)
-        return pool
+    def _start_locked(self) -> None:
+        if self.mode == "process" and self._pool is None:
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            self._warm = self._pool.submit(warm_up)
 
     def start(self) -> None:
-        """Start the worker now (a mission is starting: its first replanning must not wait)."""
+        """Start (and warm up) the worker process now rather than at the first replanning."""
         with self._lock:
-            if self._pool is None and not self.closed:
-                self._pool = self._make()
+            if not self.closed:
+                self._start_locked()
+
+    @property
+    def warm(self) -> bool:
+        w = self._warm
+        return w is not None and w.done() and not w.cancelled() and w.exception() is None
 
     def submit(self, fn, *args) -> Future:
         with self._lock:
             if self.closed:
                 raise RuntimeError("the replanning pool is shut down")
-            if self._pool is None:
-                self._pool = self._make()
-            try:
-                return self._pool.submit(fn, *args)
-            except (BrokenProcessPool, RuntimeError) as exc:
-                log.warning("replanning worker lost (%s): starting a new one", exc)
+            self._start_locked()
+            if self.mode == "process" and self.warm:
+                try:
+                    fut = self._pool.submit(fn, *args)  # type: ignore[union-attr]
+                    self.in_process += 1
+                    return fut
+                except (BrokenProcessPool, RuntimeError) as exc:
+                    log.warning("replanning worker lost (%s): starting a new one", exc)
+                    self.restarts += 1
+                    self._pool.shutdown(wait=False, cancel_futures=True)  # type: ignore[union-attr]
+                    self._pool = None
+                    self._start_locked()
+            elif self.mode == "process" and self._warm is not None and self._warm.done():
+                # the warm-up failed (the worker died starting): try a new one
                 self.restarts += 1
-                self._pool.shutdown(wait=False, cancel_futures=True)
-                self._pool = self._make()
-                return self._pool.submit(fn, *args)
+                self._pool.shutdown(wait=False, cancel_futures=True)  # type: ignore[union-attr]
+                self._pool = None
+                self._start_locked()
+            if self._thread is None:
+                self._thread = ThreadPoolExecutor(1, thread_name_prefix="replan")
+            self.in_thread += 1
+            return self._thread.submit(fn, *args)
 
     def shutdown(self, wait: bool = False) -> None:
         with self._lock:
             self.closed = True
             pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.shutdown(wait=wait, cancel_futures=True)
+            thread, self._thread = self._thread, None
+        for p in (pool, thread):
+            if p is not None:
+                p.shutdown(wait=wait, cancel_futures=True)

@@ -142,16 +142,20 @@ def test_the_service_pool_plans_in_a_worker_process_the_same_path_as_in_the_tick
     pool = ReplanPool("process")
     try:
         pool.start()
+        import time
+
+        deadline = time.monotonic() + 60.0
+        while not pool.warm and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert pool.warm
         run, clock = _run(pool)
         _drive(run, clock, 30)
         _drive(run, clock, 1, seen_at=clock.monotonic())
-        import time
-
-        deadline = time.monotonic() + 60.0  # the worker is spawned and warmed up first
+        deadline = time.monotonic() + 20.0
         while not run.replans and time.monotonic() < deadline:
             time.sleep(0.01)
             _drive(run, clock, 1)
-        assert run.replans == 1
+        assert run.replans == 1 and pool.in_process == 1 and pool.in_thread == 0
         # the same planning (a copy of the replanner in the worker): the same new path, up to what
         # the planner's wall-clock budget let it refine
         a, b = run.new_paths[0]["polyline"], sync.new_paths[0]["polyline"]
@@ -159,5 +163,25 @@ def test_the_service_pool_plans_in_a_worker_process_the_same_path_as_in_the_tick
         assert abs(run.reference.length_mm - sync.reference.length_mm) < 0.02 * sync.reference.length_mm
         assert run.replanner._poly_ref is run.reference  # noqa: SLF001 - the sampling came back too
         assert len(run.replanner._poly) > 10  # noqa: SLF001
+    finally:
+        pool.shutdown()
+
+
+def test_until_the_worker_process_is_warm_the_jobs_run_in_a_thread():
+    from service.replan_pool import ReplanPool
+
+    pool = ReplanPool("process")
+    try:
+        run, clock = _run(pool)
+        _drive(run, clock, 30)
+        _drive(run, clock, 1, seen_at=clock.monotonic())
+        assert pool.in_thread == 1 and pool.in_process == 0  # the process was only just spawned
+        import time
+
+        deadline = time.monotonic() + 20.0
+        while not run.replans and time.monotonic() < deadline:
+            time.sleep(0.005)
+            _drive(run, clock, 1)
+        assert run.replans == 1
     finally:
         pool.shutdown()

@@ -220,6 +220,10 @@ class ControlLoop:
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
+        if self.replan_executor is not None:
+            # the replanning worker process is spawned and warmed up now, while no mission runs
+            # (its start takes a core for about a second: during a mission that would cost ticks)
+            self.replan_executor.start()
         if self._thread is None:
             self._thread = threading.Thread(target=self._main, name="control-loop", daemon=True)
             self._thread.start()

@@ -10,10 +10,11 @@ priority wins). The job (:func:`nav.mission.run.replan_job`) gets a pickled copy
 replanner, the sensed obstacles and the start; the result (the new reference, its Path document,
 the conflict check's sampling) comes back pickled (~0.5 ms each way, in the pool's own threads).
 
-The process is started on the first replanning (spawned, never forked from the multi-threaded
-service; a mission that never replans costs nothing) and warmed up (imports, a first planning);
-until it is warm (about a second) the jobs run in a thread, so the first replanning does not wait
-for it. If it dies, the next submission starts a new one; a job submitted in between fails (the
+The service starts the process with its control loop (spawned, never forked from the
+multi-threaded service) and warms it up (imports, a first planning): its start takes a core for
+about a second, which during a mission would cost ticks. Until it is warm (or when :meth:`start`
+was not called: it then starts at the first replanning) the jobs run in a thread, so a
+replanning never waits for it. If it dies, the next submission starts a new one; a job submitted in between fails (the
 run then waits and tries again, as after a planning with no path). ``mode="thread"`` runs every
 job in the thread (``--replan-in thread``; ``tick`` leaves replanning in the tick, the offline
 behaviour).

@@ -36,6 +36,8 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from nav.robot import KHEPERA_IV, Robot
 
 __all__ = ["IR_BEARINGS_RAD", "US_BEARINGS_RAD", "Perception", "SensedObstacle", "ir_distance_mm"]
@@ -270,6 +272,8 @@ class Perception:
             cx, cy = self._predict(tr, stamp)
             if (cx - x) ** 2 + (cy - y) ** 2 <= reach * reach:
                 near.append((tr, cx, cy))
+        if near:  # as arrays: each beam tests them all at once (numpy)
+            near = (near, np.array([(c[1], c[2], c[0].radius) for c in near], dtype=float).T)
         for b, d, hit, half, dmin in beams:
             a = th + b
             ca, sa = math.cos(a), math.sin(a)
@@ -289,18 +293,21 @@ class Perception:
         return len(points)
 
     def _free(self, near, ox, oy, a, half, dmin, dmax) -> None:
+        """A miss for each track of ``near`` ((tracks, array of their predicted centres and radii))
+        whose centre the beam from (ox, oy) along ``a`` passes through before ``dmax``."""
         if dmax <= dmin:
             return
         half_eff = max(half * 0.7, math.radians(5.0))
-        for tr, cx, cy in near:
-            dx, dy = cx - ox, cy - oy
-            dist = math.hypot(dx, dy)
-            if not (dmin <= dist <= dmax - tr.radius * 0.5):
-                continue
-            off = math.atan2(dy, dx) - a
-            off = math.atan2(math.sin(off), math.cos(off))
-            if abs(off) <= half_eff:
-                tr.misses += 1
+        tracks, (cx, cy, r) = near
+        dx, dy = cx - ox, cy - oy
+        dist = np.hypot(dx, dy)
+        inside = (dmin <= dist) & (dist <= dmax - r * 0.5)
+        if not inside.any():
+            return
+        off = np.arctan2(dy, dx) - a
+        off = np.arctan2(np.sin(off), np.cos(off))
+        for i in np.flatnonzero(inside & (np.abs(off) <= half_eff)):
+            tracks[i][0].misses += 1
 
     def _predict(self, tr: _Track, t: float) -> tuple[float, float]:
         dt = t - tr.t
@@ -319,16 +326,16 @@ class Perception:
     def _associate(self, stamp: float, points) -> None:
         groups: dict[str, list] = {}
         fresh: list[list] = []
+        tracks = list(self._tracks.values())
+        if tracks:  # the tracks' predicted circles, once for all the points (numpy)
+            pred = np.array([(*self._predict(tr, stamp), tr.radius) for tr in tracks], dtype=float)
         for px, py in points:
-            best, bd = None, math.inf
-            for tr in self._tracks.values():
-                cx, cy = self._predict(tr, stamp)
-                d = math.hypot(px - cx, py - cy) - tr.radius
-                if d < bd:
-                    best, bd = tr, d
-            if best is not None and bd <= self.associate_mm:
-                groups.setdefault(best.id, []).append((px, py))
-                continue
+            if tracks:
+                dist = np.hypot(px - pred[:, 0], py - pred[:, 1]) - pred[:, 2]
+                i = int(np.argmin(dist))
+                if dist[i] <= self.associate_mm:
+                    groups.setdefault(tracks[i].id, []).append((px, py))
+                    continue
             for g in fresh:  # points of this reading close together: one new track
                 if math.hypot(px - g[0][0], py - g[0][1]) <= 2 * self.associate_mm:
                     g.append((px, py))

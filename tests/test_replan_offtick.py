@@ -185,3 +185,26 @@ def test_until_the_worker_process_is_warm_the_jobs_run_in_a_thread():
         assert run.replans == 1
     finally:
         pool.shutdown()
+
+
+def test_a_path_planned_off_the_tick_that_the_robot_has_left_is_planned_again():
+    gate = Gate()
+    run, clock = _run(gate)
+    _drive(run, clock, 30)
+    trigger = clock.monotonic()
+    _drive(run, clock, 1, seen_at=trigger)
+    assert len(gate.jobs) == 1
+    gate.release()
+    # meanwhile the robot is 60 mm away from where the new path starts (it drove on elsewhere)
+    now = clock.monotonic()
+    st = run.last.refstate
+    run.tick(RobotSample((st.x + 40.0, st.y + 60.0, st.theta), (st.v, st.w), now), now)
+    assert run.replans == 0 and run.replans_discarded == 1
+    assert len(gate.jobs) == 1  # planned again from the robot's pose at once
+    gate.release()
+    clock.advance(0.02)
+    now = clock.monotonic()
+    run.tick(RobotSample((st.x + 40.0, st.y + 60.0, st.theta), (st.v, st.w), now), now)
+    assert run.replans == 1
+    # the latency still counts from the first triggering sample
+    assert abs(run.replan_latency_ms()["max"] - (now - trigger) * 1e3) < 1e-6

@@ -252,6 +252,10 @@ class MissionRun:
         #: to the new one at the first tick after the planning ended
         self.replan_executor = replan_executor
         self._pending: tuple | None = None  # (future, trigger stamp, submitted at, hits, sensed)
+        #: a path planned off the tick is taken only while the robot is within this of it (mm);
+        #: else it is planned again from the robot's pose (counted in ``replans_discarded``)
+        self.replan_reentry_mm = 20.0
+        self.replans_discarded = 0
         self._ir_stamp: float | None = None
         self._us_stamp: float | None = None
         self._v_eff = 0.0
@@ -338,6 +342,12 @@ class MissionRun:
             else:
                 if poly is not None:
                     rp.adopt(r.reference, poly)  # the conflict check's sampling, made off the tick
+                if r.ok and r.reference is not None and self._off_path(r.reference, pose):
+                    # the robot drove on along the old path meanwhile and the new one leaves it: plan
+                    # again from here (the latency still counts from the first trigger)
+                    self.replans_discarded += 1
+                    self._try_replan(now, pose, sensed, trigger, self._v_eff, hits)
+                    return
                 self._apply_replan(r, now, pose, trigger, hits, sensed, now - submitted)
             return
         changed = per.version != self._seen_version
@@ -376,16 +386,27 @@ class MissionRun:
         r = rp.replan(pose, sensed, speed)
         self._apply_replan(r, now, pose, trigger, hits, sensed, None)
 
+    def _off_path(self, reference: Reference, pose) -> bool:
+        """The robot at ``pose`` is farther than :attr:`replan_reentry_mm` from ``reference``
+        (a path planned off the tick, from where the robot was at the submission)."""
+        s = reference.nearest_s(pose[0], pose[1], hint=0.0)
+        x, y, _, _ = reference.pose_at_s(s)
+        return math.hypot(x - pose[0], y - pose[1]) > self.replan_reentry_mm
+
     def _apply_replan(self, r, now: float, pose, trigger: float, hits, sensed, elapsed: float | None) -> None:
         """Take a replanning's result at ``now``. ``elapsed``: None when it was planned in this
         tick (the first command on it goes out after ``plan_time_ms``), else how long ago it was
-        submitted (s): the new reference, which starts where the robot was then, is entered that
-        far in (the robot drove on meanwhile) and the latency is the sensor sample to this tick."""
+        submitted (s): the new reference, which starts where the robot was then, is entered at the
+        robot's place on it (the robot drove on meanwhile) and the latency is the sensor sample to
+        this tick."""
         if r.ok and r.reference is not None:
             self._done_before += self.reference.nearest_s(pose[0], pose[1], hint=self.progress_s)
             self.progress_s = 0.0
             self.reference = r.reference
-            self._ref_t = 0.0 if elapsed is None else max(elapsed, 0.0)
+            # off the tick: entered at the robot's place on it (it started where the robot was at
+            # the submission; the robot drove on meanwhile)
+            self._ref_t = 0.0 if elapsed is None else r.reference.time_at_s(
+                r.reference.nearest_s(pose[0], pose[1], hint=0.0))
             self._rate = 1.0
             self.replans += 1
             self.waiting = False

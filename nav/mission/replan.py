@@ -131,11 +131,6 @@ class Replanner:
             self._poly_ref = reference
         return self._poly
 
-    def prepare(self, reference: Reference) -> None:
-        """Sample ``reference`` for :meth:`conflicts` now (a replanning off the control tick does
-        it in its thread, so the first conflict check on the new path costs the tick nothing)."""
-        self._polyline(reference)
-
     def __getstate__(self) -> dict:
         # a copy for another process (a replanning off the tick) leaves the sampling cache out
         state = dict(self.__dict__)

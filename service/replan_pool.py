@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -31,6 +32,20 @@ from concurrent.futures.process import BrokenProcessPool
 log = logging.getLogger(__name__)
 
 __all__ = ["ReplanPool", "warm_up"]
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """In the worker (the pool's initializer): exit as soon as the service that spawned it is gone
+    (a service killed outright does not shut its pool down: the worker would be left behind)."""
+    import os
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def warm_up() -> bool:
@@ -62,7 +77,8 @@ class ReplanPool:
 
     def _start_locked(self) -> None:
         if self.mode == "process" and self._pool is None:
-            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_watch_parent, initargs=(os.getpid(),))
             self._warm = self._pool.submit(warm_up)
 
     def start(self) -> None:

@@ -208,3 +208,36 @@ def test_a_path_planned_off_the_tick_that_the_robot_has_left_is_planned_again():
     assert run.replans == 1
     # the latency still counts from the first triggering sample
     assert abs(run.replan_latency_ms()["max"] - (now - trigger) * 1e3) < 1e-6
+
+
+def test_the_worker_process_goes_when_the_service_is_killed_outright():
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.support.procs import ROOT
+
+    code = ("from service.replan_pool import ReplanPool; import os, time; p = ReplanPool(); p.start(); "
+            "print(p._pool.submit(os.getpid).result(), flush=True); time.sleep(60)")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=str(ROOT))
+    try:
+        worker = int(proc.stdout.readline())
+        os.kill(proc.pid, signal.SIGKILL)  # no shutdown of its pool
+        proc.wait(10)
+        deadline = time.monotonic() + 10.0
+        gone = False
+        while not gone and time.monotonic() < deadline:
+            try:
+                os.kill(worker, 0)
+                time.sleep(0.1)
+            except ProcessLookupError:
+                gone = True
+        if not gone:
+            os.kill(worker, signal.SIGKILL)
+        assert gone, f"the replanning worker {worker} outlived its service"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -254,7 +254,7 @@ class MissionRun:
         self._pending: tuple | None = None  # (future, trigger stamp, submitted at, hits, sensed)
         #: a path planned off the tick is taken only while the robot is within this of it (mm);
         #: else it is planned again from the robot's pose (counted in ``replans_discarded``)
-        self.replan_reentry_mm = 20.0
+        self.replan_reentry_mm = 50.0
         self.replans_discarded = 0
         self._ir_stamp: float | None = None
         self._us_stamp: float | None = None

@@ -36,7 +36,7 @@ if TYPE_CHECKING:  # the dynamic-world parts (given at construction; None: the s
     from nav.mission.safety import SafetyMonitor, SafetyVerdict
     from nav.perception import Perception
 
-__all__ = ["MissionRun", "Outcome", "RobotSample", "RunConfig", "TickSample", "mission_controller",
+__all__ = ["MissionRun", "Outcome", "replan_job", "RobotSample", "RunConfig", "TickSample", "mission_controller",
            "mission_reference"]
 
 
@@ -139,6 +139,16 @@ def mission_controller(name: "str | Controller", speed_mm_s: float, robot: Robot
     return make_controller(name, robot)
 
 
+def replan_job(replanner: "Replanner", start: tuple[float, float, float], sensed: tuple, speed_mm_s: float):
+    """One replanning off the control tick (what :class:`MissionRun` submits to its
+    ``replan_executor``; a module-level function, so that a process pool can run it on a copy of
+    the replanner): the :class:`~nav.mission.replan.Replan` and, when it found a path, the conflict
+    check's sampling of the new reference (:meth:`Replanner.prepare`), else None."""
+    r = replanner.replan(start, sensed, speed_mm_s)
+    poly = replanner.prepare(r.reference) if r.ok and r.reference is not None else None
+    return r, poly
+
+
 class MissionRun:
     """The tracking of one mission (pure computation; see the module docstring).
 
@@ -170,6 +180,7 @@ class MissionRun:
         standoff_mm: float = 120.0,
         standoff_speed_mm_s: float = 60.0,
         contact_fault_mm_s: float = 1.0,
+        replan_executor: Any = None,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -235,6 +246,16 @@ class MissionRun:
         self._seen_version = -1
         self._blocked_since: float | None = None
         self._block_reason = ""
+        #: where replannings run: None, in the tick (deterministic: the offline runs); an executor
+        #: (``submit(fn) -> Future``; the service's one replanning thread), off the tick: the
+        #: tick goes on with the current reference (the safety layer still acts) and switches
+        #: to the new one at the first tick after the planning ended
+        self.replan_executor = replan_executor
+        self._pending: tuple | None = None  # (future, trigger stamp, submitted at, hits, sensed)
+        #: a path planned off the tick is taken only while the robot is within this of it (mm);
+        #: else it is planned again from the robot's pose (counted in ``replans_discarded``)
+        self.replan_reentry_mm = 50.0
+        self.replans_discarded = 0
         self._ir_stamp: float | None = None
         self._us_stamp: float | None = None
         self._v_eff = 0.0
@@ -308,6 +329,27 @@ class MissionRun:
         per, rp = self.perception, self.replanner
         if per is None or rp is None:
             return
+        if self._pending is not None:
+            fut, trigger, submitted, hits, sensed = self._pending
+            if not fut.done():
+                return  # one replanning at a time; the current reference goes on meanwhile
+            self._pending = None
+            try:
+                r, poly = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a planning that raised: no path this time
+                self.waiting = True
+                self._block_reason = f"the replanning failed: {type(exc).__name__}: {exc}"
+            else:
+                if poly is not None:
+                    rp.adopt(r.reference, poly)  # the conflict check's sampling, made off the tick
+                if r.ok and r.reference is not None and self._off_path(r.reference, pose):
+                    # the robot drove on along the old path meanwhile and the new one leaves it: plan
+                    # again from here (the latency still counts from the first trigger)
+                    self.replans_discarded += 1
+                    self._try_replan(now, pose, sensed, trigger, self._v_eff, hits)
+                    return
+                self._apply_replan(r, now, pose, trigger, hits, sensed, now - submitted)
+            return
         changed = per.version != self._seen_version
         if self.waiting:
             if not changed and now - self._last_try < rp.wait_period_s:
@@ -336,18 +378,42 @@ class MissionRun:
         rp = self.replanner
         assert rp is not None
         self._last_try = now
+        if self.replan_executor is not None:
+            start = (float(pose[0]), float(pose[1]), float(pose[2]))
+            fut = self.replan_executor.submit(replan_job, rp, start, tuple(sensed), float(speed))
+            self._pending = (fut, trigger, now, tuple(hits), tuple(sensed))
+            return
         r = rp.replan(pose, sensed, speed)
+        self._apply_replan(r, now, pose, trigger, hits, sensed, None)
+
+    def _off_path(self, reference: Reference, pose) -> bool:
+        """The robot at ``pose`` is farther than :attr:`replan_reentry_mm` from ``reference``
+        (a path planned off the tick, from where the robot was at the submission)."""
+        s = reference.nearest_s(pose[0], pose[1], hint=0.0)
+        x, y, _, _ = reference.pose_at_s(s)
+        return math.hypot(x - pose[0], y - pose[1]) > self.replan_reentry_mm
+
+    def _apply_replan(self, r, now: float, pose, trigger: float, hits, sensed, elapsed: float | None) -> None:
+        """Take a replanning's result at ``now``. ``elapsed``: None when it was planned in this
+        tick (the first command on it goes out after ``plan_time_ms``), else how long ago it was
+        submitted (s): the new reference, which starts where the robot was then, is entered at the
+        robot's place on it (the robot drove on meanwhile) and the latency is the sensor sample to
+        this tick."""
         if r.ok and r.reference is not None:
             self._done_before += self.reference.nearest_s(pose[0], pose[1], hint=self.progress_s)
             self.progress_s = 0.0
             self.reference = r.reference
-            self._ref_t = 0.0
+            # off the tick: entered at the robot's place on it (it started where the robot was at
+            # the submission; the robot drove on meanwhile)
+            self._ref_t = 0.0 if elapsed is None else r.reference.time_at_s(
+                r.reference.nearest_s(pose[0], pose[1], hint=0.0))
             self._rate = 1.0
             self.replans += 1
             self.waiting = False
             self.goal_checker.reset()
             self.new_paths.append(r.document)
-            self.replan_latencies_ms.append(max(now - trigger, 0.0) * 1e3 + r.plan_time_ms)
+            extra = r.plan_time_ms if elapsed is None else 0.0
+            self.replan_latencies_ms.append(max(now - trigger, 0.0) * 1e3 + extra)
         else:
             if not self.waiting:
                 self.waiting = True

@@ -411,6 +411,42 @@ class MissionRun:
             return raw, stop
         return RefState(raw.x, raw.y, raw.theta, raw.v * r, raw.w * r, raw.v_dot * r, raw.s, raw.done), stop
 
+    def _filter_command(self, now: float, vl: float, vr: float, measured) -> tuple[float, float, bool]:
+        """The safety layer on the wheel command itself (after the controller): the translation
+        the controller asks for (which is not the reference's: turning on the spot, the tracking
+        controller still drives forward or back to catch up) and the robot's measured one (the
+        wheels lag the command) are both checked. A stop zone hit returns (vl, vr, True) (the
+        caller stops the robot); in a slowdown zone the translation is capped, the turn rate kept.
+        (mm/s, rad/s)"""
+        sm = self.safety
+        assert sm is not None
+        L = self.robot.wheel_distance_mm
+        v, w = 0.5 * (vl + vr), (vr - vl) / L
+        verdict = sm.check(now, v, w)
+        vm, wm = float(measured[0]), float(measured[1])
+        if abs(vm) >= sm.moving_mm_s and (abs(v) < sm.moving_mm_s or vm * v > 0.0) and verdict.zone != "stop":
+            other = sm.check(now, vm, wm)
+            if other.limit_mm_s < verdict.limit_mm_s:
+                verdict = other
+        if verdict.zone == "stop":
+            self.safety_verdict = verdict
+            return vl, vr, True
+        if abs(v) > verdict.limit_mm_s:
+            self.safety_verdict = verdict
+            v = math.copysign(verdict.limit_mm_s, v)
+            vl, vr = unicycle_to_wheels(v, w, L)
+        return vl, vr, False
+
+    def _stop_wheels(self, dt: float) -> tuple[float, float]:
+        """The wheel speeds (mm/s) of a stop that ends the translation first: the last command's
+        turn on the spot part, slowed by the wheels' acceleration limit (both wheels brake at
+        once: a turning robot whose wheels were set to zero would go on translating until the
+        slower wheel stopped). A disk turning on the spot moves no rim point toward anything."""
+        pl, pr = self.last.wheels
+        u = 0.5 * (pr - pl)
+        u = math.copysign(max(abs(u) - self.robot.max_accel_mm_s2 * dt, 0.0), u)
+        return -u, u
+
     # -- one tick ------------------------------------------------------------------------------
     def tick(self, sample: RobotSample, now: float | None = None) -> tuple[float, float]:
         """The wheel speeds (vl, vr) in mm/s for this tick (``now``: default the clock's). May
@@ -446,11 +482,15 @@ class MissionRun:
             self._ref_t += dt
             ref, cmd = step(self.controller, self.reference, self._ref_t, pose, sample.velocity)
         vl, vr = cmd.vl, cmd.vr
+        if self.phase == "tracking" and not (self.waiting or held) and self.safety is not None:
+            vl, vr, held = self._filter_command(now, vl, vr, sample.velocity)
+            if held:
+                self._rate = 0.0  # the reference waits for the robot
         gc = self.goal_checker
         blocked = self.phase == "tracking" and (self.waiting or held)
         self.backing = False
         if blocked:
-            vl = vr = 0.0
+            vl, vr = self._stop_wheels(dt)
             if self.waiting and self._too_close(now, pose):
                 vl = vr = -self.standoff_speed_mm_s
                 self.backing = True

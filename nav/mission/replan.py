@@ -63,7 +63,13 @@ class Replanner:
     the thing is seen: the new path then still keeps the margin, no replanning at each growth);
     ``plan_radius_mm``: only sensed obstacles within this of the robot are planned around (the
     others are met again by the conflict check when nearer: the planning stays small);
-    ``check_period_s``: the conflict check runs this often (and whenever perception changes)."""
+    ``check_period_s``: unused (kept for callers; the conflict check runs at each new sensor
+    reading, see :meth:`nav.mission.MissionRun.feed_proximity`); ``lookahead_mm``: only the
+    stretch of the rest of the path this long is checked (hysteresis: the current path is kept
+    while it stays valid); ``time_slack_s``: a moving obstacle is checked against a path point
+    at the times the robot may be there (see :meth:`conflicts`); ``inside_tolerance_mm``: with
+    the robot already within the margin of an obstacle, a path only conflicts with it where it
+    goes this much deeper."""
 
     def __init__(
         self,
@@ -86,6 +92,9 @@ class Replanner:
         inflate_mm: float = 40.0,
         plan_radius_mm: float = 3000.0,
         check_period_s: float = 0.1,
+        lookahead_mm: float = 1500.0,
+        time_slack_s: float = 1.0,
+        inside_tolerance_mm: float = 30.0,
     ) -> None:
         if not (budget_s > 0 and horizon_s >= 0 and sweep_step_s > 0 and check_step_mm > 0):
             raise ValueError("Replanner: budget_s, sweep_step_s, check_step_mm must be > 0 and horizon_s >= 0")
@@ -108,6 +117,9 @@ class Replanner:
         self.inflate_mm = float(inflate_mm)
         self.plan_radius_mm = float(plan_radius_mm)
         self.check_period_s = float(check_period_s)
+        self.lookahead_mm = float(lookahead_mm)
+        self.time_slack_s = float(time_slack_s)
+        self.inside_tolerance_mm = float(inside_tolerance_mm)
         # the planners are imported on first use: import them now, not in the first replanning
         import nav.planners.free_segments  # noqa: F401
         import nav.planners.optimal  # noqa: F401
@@ -139,16 +151,27 @@ class Replanner:
         return c, (c[0] + ob.velocity[0] * self.horizon_s, c[1] + ob.velocity[1] * self.horizon_s)
 
     def conflicts(self, reference: Reference, s_from: float, pose, sensed: Sequence[SensedObstacle]) -> list[SensedObstacle]:
-        """The sensed obstacles the rest of ``reference`` (from arc length ``s_from`` mm) comes
-        within the safety margin of (swept over the horizon when moving), the robot being at
-        ``pose``. An obstacle the robot is already closer to than the margin only conflicts where
-        the path comes closer still (the path leads away from it)."""
+        """The sensed obstacles the rest of ``reference`` within the look-ahead (from arc length
+        ``s_from`` mm to ``s_from + lookahead_mm``) comes within the safety margin of, the robot
+        being at ``pose``. The current path is kept while that stretch stays valid (hysteresis:
+        what lies further along is checked again when the robot gets there).
+
+        A static obstacle conflicts where the stretch comes within the margin of its circle. A
+        moving one is checked against *when* the robot gets there: the path point ``t`` s ahead
+        (at the cruise speed) against the obstacle's predicted centres over ``[t - time_slack_s,
+        1.5 t + time_slack_s]`` (the robot may be slower than the cruise speed), within the
+        horizon (beyond it the prediction says nothing; checked again later). An obstacle the
+        robot is already closer to than the margin only conflicts where the path comes closer
+        still (the path leads away from it)."""
         if not sensed:
             return []
         poly = self._polyline(reference)
-        rest = poly[poly[:, 0] >= s_from - 1e-9][:, 1:]
-        if len(rest) == 0:
-            rest = poly[-1:, 1:]
+        sel = (poly[:, 0] >= s_from - 1e-9) & (poly[:, 0] <= s_from + self.lookahead_mm)
+        rows = poly[sel]
+        if len(rows) == 0:
+            rows = poly[-1:]
+        rest = rows[:, 1:]
+        t_at = np.maximum(rows[:, 0] - s_from, 0.0) / max(self.speed_mm_s, 1.0)
         R = self.robot.radius_mm
         m = self.safety_margin_mm
         px, py = float(pose[0]), float(pose[1])
@@ -161,9 +184,21 @@ class Replanner:
             if (min(a[0], b[0]) - reach > hi[0] or max(a[0], b[0]) + reach < lo[0]
                     or min(a[1], b[1]) - reach > hi[1] or max(a[1], b[1]) + reach < lo[1]):
                 continue
-            d = _dist_to_segment(rest, a, b) - ob.radius - R
-            here = float(_dist_to_segment(np.array([[px, py]]), a, b)[0]) - ob.radius - R
-            need = m if here >= m else max(here, 0.0) - 1.0
+            here = float(_dist_to_segment(np.array([[px, py]]), a, a)[0]) - ob.radius - R
+            # already within the margin (a cluster grown over the robot, something that came
+            # close): only a path going deeper by more than inside_tolerance_mm conflicts (the
+            # path leads away from it; the safety layer guards the rest)
+            need = m if here >= m else here - self.inside_tolerance_mm
+            if ob.velocity is None:
+                d = _dist_to_segment(rest, a, b) - ob.radius - R
+            else:
+                t0 = np.maximum(t_at - self.time_slack_s, 0.0)
+                t1 = np.minimum(1.5 * t_at + self.time_slack_s, self.horizon_s)
+                ok = t0 <= self.horizon_s
+                if not ok.any():
+                    continue
+                vx, vy = ob.velocity
+                d = _dist_to_moving(rest[ok], a, (vx, vy), t0[ok], np.maximum(t1[ok], t0[ok])) - ob.radius - R
             if float(d.min()) < need:
                 out.append(ob)
         return out
@@ -230,6 +265,19 @@ def _warm_up(planner: str, robot: Robot) -> None:
     except Exception:  # noqa: BLE001 - an unknown planner fails later, where it is handled
         return
     _WARM.add(planner)
+
+
+def _dist_to_moving(pts: np.ndarray, c, v, t0: np.ndarray, t1: np.ndarray) -> np.ndarray:
+    """Distances (mm) from each row of ``pts`` to the segment its own times ``t0``..``t1`` (s)
+    cut out of the straight track ``c + v t`` (mm, mm/s)."""
+    vx, vy = v
+    ax, ay = c[0] + vx * t0, c[1] + vy * t0
+    dx, dy = vx * (t1 - t0), vy * (t1 - t0)
+    L2 = dx * dx + dy * dy
+    rx, ry = pts[:, 0] - ax, pts[:, 1] - ay
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(L2 > 0.0, np.clip((rx * dx + ry * dy) / np.where(L2 > 0.0, L2, 1.0), 0.0, 1.0), 0.0)
+    return np.hypot(rx - t * dx, ry - t * dy)
 
 
 def _dist_to_segment(pts: np.ndarray, a, b) -> np.ndarray:

@@ -19,6 +19,7 @@ rad, rad/s, s.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -220,7 +221,9 @@ class MissionRun:
         self.blocked_s = 0.0
         self.contacts = 0
         self.contacts_total = 0
-        #: replanning latencies (ms): the sensor sample that triggered it to the first command
+        #: replanning latencies (ms): from the stamp of the sensor reading that triggered it to the
+        #: first command on the new path (the reading's age at the tick's start on the run's clock
+        #: plus the tick's wall-clock compute)
         self.replan_latencies_ms: list[float] = []
         #: Path documents of the replans not yet taken by :meth:`pop_paths` (the service publishes them)
         self.new_paths: list[dict] = []
@@ -238,6 +241,9 @@ class MissionRun:
         self._ir_stamp: float | None = None
         self._us_stamp: float | None = None
         self._v_eff = 0.0
+        self._sensor_stamp: float | None = None  # the newest IR / ultrasonic stamp fed (s)
+        self._checked_stamp: float | None = None  # the newest one a replanning decision used
+        self._latency_trigger: float | None = None
 
     # -- clock ---------------------------------------------------------------------------------
     def mission_time(self, now: float | None = None) -> float:
@@ -271,6 +277,7 @@ class MissionRun:
         if values is None or stamp == self._ir_stamp:
             return
         self._ir_stamp = stamp
+        self._sensor_stamp = stamp if self._sensor_stamp is None else max(self._sensor_stamp, stamp)
         if self.perception is not None:
             self.perception.add_proximity(stamp, values)
         if self.safety is not None:
@@ -281,6 +288,7 @@ class MissionRun:
         if ranges_mm is None or stamp == self._us_stamp:
             return
         self._us_stamp = stamp
+        self._sensor_stamp = stamp if self._sensor_stamp is None else max(self._sensor_stamp, stamp)
         if self.perception is not None:
             self.perception.add_ultrasonic(stamp, ranges_mm)
         if self.safety is not None:
@@ -305,32 +313,35 @@ class MissionRun:
         return self.perception.obstacles(self.clock.monotonic() if now is None else now)
 
     def _replan_step(self, now: float, pose) -> None:
+        """Replanning decisions, taken only on fresh sensor data: at a tick that got a new IR or
+        ultrasonic reading (its stamp is the trigger of a replan: the latency runs from it).
+        Tracking: replan when the rest of the path within the look-ahead conflicts
+        (:meth:`Replanner.conflicts`; the path is kept while it stays valid). Waiting: try again
+        when perception changed or every ``wait_period_s``."""
         per, rp = self.perception, self.replanner
         if per is None or rp is None:
             return
+        stamp = self._sensor_stamp
+        if stamp is None or stamp == self._checked_stamp:
+            return
+        self._checked_stamp = stamp
         changed = per.version != self._seen_version
         if self.waiting:
             if not changed and now - self._last_try < rp.wait_period_s:
                 return
             self._seen_version = per.version
-            sensed = per.obstacles(now)
-            self._try_replan(now, pose, sensed, per.version_stamp if changed else now, 0.0)
+            self._try_replan(now, pose, per.obstacles(now), stamp, 0.0)
             return
         if now - self._last_try < rp.min_interval_s:
             return
-        fresh = changed or per.updates != self._seen_updates
-        if not fresh and now - self._last_check < rp.check_period_s:
-            return
-        self._last_check = now
         self._seen_version = per.version
-        self._seen_updates = per.updates
         sensed = per.obstacles(now)
         if not sensed:
             return
         s_from = self.last.refstate.s if self.last.refstate is not None and self.last.source is not None else 0.0
         hits = rp.conflicts(self.reference, s_from, pose, sensed)
         if hits:
-            self._try_replan(now, pose, sensed, max(o.last_seen for o in hits), self._v_eff, hits)
+            self._try_replan(now, pose, sensed, stamp, self._v_eff, hits)
 
     def _try_replan(self, now: float, pose, sensed, trigger: float, speed: float, hits=()) -> None:
         rp = self.replanner
@@ -347,7 +358,8 @@ class MissionRun:
             self.waiting = False
             self.goal_checker.reset()
             self.new_paths.append(r.document)
-            self.replan_latencies_ms.append(max(now - trigger, 0.0) * 1e3 + r.plan_time_ms)
+            # completed at the end of the tick, when the first command on the new path is out
+            self._latency_trigger = trigger
         else:
             if not self.waiting:
                 self.waiting = True
@@ -452,6 +464,7 @@ class MissionRun:
         """The wheel speeds (vl, vr) in mm/s for this tick (``now``: default the clock's). May
         set :attr:`outcome` (the wheels are then zero); :meth:`telemetry` describes the tick."""
         now = self.clock.monotonic() if now is None else now
+        wall0 = time.perf_counter()
         if self.t0 is None:
             self.t0 = now
             self._phase_since = now
@@ -536,6 +549,13 @@ class MissionRun:
                 self._end("succeeded", None, None, now)
         self.last = TickSample(pose, (ref.x, ref.y, ref.theta), (cmd.xe, cmd.ye, cmd.thetae), (cmd.s1, cmd.s2),
                                (vl, vr), ref, cmd, sample, now)
+        if self._latency_trigger is not None:
+            # replan latency: the triggering reading's age when this tick started (the run's clock)
+            # plus this tick's compute up to the command on the new path (wall clock: perception,
+            # the conflict check, the planning, the controller)
+            self.replan_latencies_ms.append(max(now - self._latency_trigger, 0.0) * 1e3
+                                            + (time.perf_counter() - wall0) * 1e3)
+            self._latency_trigger = None
         return vl, vr
 
     def telemetry(self) -> dict:

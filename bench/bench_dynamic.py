@@ -13,7 +13,9 @@ a simulated clock (faster than real time), seed = the world's seed. Policies:
   exists in this tree: the table says whether it had perception.
 
 Per policy: success rate (``succeeded``: goal reached, no contact at all); robot-at-fault
-contacts (``robot_speed_toward_mm_s > 0``, the target being 0 for ``full``) and all contacts;
+contacts (``robot_speed_toward_mm_s`` above 1 mm/s, ``sim_robot.offline.FAULT_MM_S``, the
+mission pipeline's rule; the target being 0 for ``full``), the contacts at 0..1 mm/s toward (a
+robot turning on the spot while something walks into it; reported apart) and all contacts;
 time to goal divided by the time of the ``blind`` pipeline on the same world with every obstacle
 known and static (planned on the full map, movers removed), median and 90th percentile over the
 succeeded runs; replans; the replan latency p50 / p99 over all replans (sensor sample to the
@@ -43,7 +45,7 @@ POLICIES = ("blind", "braitenberg", "full")
 
 
 def _job(args: tuple[int, str]) -> dict:
-    from sim_robot.offline import OfflineConfig, run_offline, static_world
+    from sim_robot.offline import FAULT_MM_S, OfflineConfig, run_offline, static_world
 
     seed, policy = args
     case = make_case(seed)
@@ -55,6 +57,7 @@ def _job(args: tuple[int, str]) -> dict:
     return {"seed": seed, "layout": case.layout, "policy": policy, "movers": len(case.world.movers),
             "state": res.outcome.state, "code": res.outcome.code, "time_s": res.time_s,
             "contacts": res.contacts, "contacts_total": res.contacts_total, "replans": res.replans,
+            "creep_contacts": sum(1 for e in res.contact_events if 0.0 < e["robot_speed_toward_mm_s"] <= FAULT_MM_S),
             "blocked_s": res.blocked_s, "latencies_s": res.replan_latencies_s, "perception": res.perception,
             "wall_s": res.wall_time_s, "sim_s": res.sim_time_s}
 
@@ -73,10 +76,10 @@ def _fmt(v, nd=2, unit="") -> str:
 def summarise(rows: list[dict], n_worlds: int) -> tuple[str, dict]:
     ref = {r["seed"]: r for r in rows if r["policy"] == "reference"}
     out, figures = [], {}
-    out.append("| policy | perception | succeeded | robot-at-fault contacts (worlds) | all contacts | "
+    out.append("| policy | perception | succeeded | robot-at-fault contacts (worlds) | at 0..1 mm/s | all contacts | "
                "time / known-static time, median (p90) | replans (mean per run) | replan latency p50 / p99 | "
                "waiting, mean | failures |")
-    out.append("|---|---|---|---|---|---|---|---|---|---|")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for pol in POLICIES:
         rs = [r for r in rows if r["policy"] == pol]
         if not rs:
@@ -100,6 +103,7 @@ def summarise(rows: list[dict], n_worlds: int) -> tuple[str, dict]:
                         "replans": replans, "latency_p99_ms": None if p99 is None else p99 * 1e3}
         out.append(
             f"| {pol} | {perception} | {len(ok)}/{len(rs)} ({100.0 * len(ok) / len(rs):.0f} %) | {fault} ({fault_worlds}) | "
+            f"{sum(r.get('creep_contacts', 0) for r in rs)} | "
             f"{sum(r['contacts_total'] for r in rs)} | {_fmt(med)} ({_fmt(_pct(ratios, 0.9))}) | "
             f"{replans} ({replans / len(rs):.2f}) | "
             f"{_fmt(None if p50 is None else p50 * 1e3, 2, ' ms')} / {_fmt(None if p99 is None else p99 * 1e3, 2, ' ms')} | "

@@ -23,7 +23,8 @@ Drivers (:data:`DRIVERS`):
   says ``"perception": false``.
 
 Contacts are the simulator's (:meth:`Simulator.pop_contacts`): ``contacts`` counts the
-robot-at-fault ones (``robot_speed_toward_mm_s > 0``), ``contacts_total`` all of them. A run
+robot-at-fault ones (``robot_speed_toward_mm_s > FAULT_MM_S``, 1 mm/s, the mission pipeline's
+rule), ``contacts_total`` all of them. A run
 with any contact never ends ``succeeded``: it ends ``failed`` with code ``contact``.
 Deterministic: the same world, start, goal, known map, driver and seed give the same result.
 Units: mm, mm/s, rad, s.
@@ -44,6 +45,11 @@ from nav.robot import KHEPERA_IV, Robot
 from nav.world import Map
 from sim_robot.sim import IR_BEARINGS_RAD, Simulator
 from sim_robot.world import World
+
+#: a contact is the robot's fault when its speed toward the thing exceeds this (mm/s): the rule of
+#: ``MissionRun.contact_fault_mm_s`` (the service's too); a robot turning on the spot or creeping
+#: at under 1 mm/s while a mover walks into it is not driving into it
+FAULT_MM_S = 1.0
 
 __all__ = ["DRIVERS", "BlindDriver", "BraitenbergDriver", "Driver", "OfflineConfig", "OfflineResult",
            "PipelineDriver", "dynamic_parts", "known_nothing", "make_driver", "plot_offline", "run_offline", "static_world"]
@@ -409,7 +415,7 @@ def static_world(world: World) -> World:
 class OfflineResult:
     """An offline run: the outcome (after the contact rule), the numbers and the recorded truth.
 
-    ``contacts``: robot-at-fault contacts (``robot_speed_toward_mm_s > 0``); ``contact_events``:
+    ``contacts``: robot-at-fault contacts (``robot_speed_toward_mm_s > FAULT_MM_S``); ``contact_events``:
     all the simulator's contact events; ``track``: (t, x, y) of the true robot; ``odom_track``:
     (x, y) of the odometry; ``movers``: id -> list of (t, x, y, radius); ``sensed``: the last
     sensed obstacles; ``sensed_seen``: every sensed obstacle ever reported (for the plot)."""
@@ -580,7 +586,7 @@ def run_offline(world: World, start: Sequence[float], goal: Sequence[float], dri
     fields = drv.result_fields(final_odom)
     outcome = drv.outcome
     assert outcome is not None
-    at_fault = [e for e in events if e["robot_speed_toward_mm_s"] > 0.0]
+    at_fault = [e for e in events if e["robot_speed_toward_mm_s"] > FAULT_MM_S]
     if events and outcome.state == "succeeded":
         worst = max(events, key=lambda e: e["robot_speed_toward_mm_s"])
         outcome = replace(outcome, state="failed", code="contact",

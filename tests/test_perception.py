@@ -118,14 +118,42 @@ def test_replan_trigger_static_and_predicted_mover():
     assert rp.conflicts(ref, 0.0, pose, [_ob((1500.0, 150.0))])  # 150 - 100 - 70 < 20
     assert not rp.conflicts(ref, 0.0, pose, [_ob((1500.0, 400.0))])
     assert not rp.conflicts(ref, 1800.0, pose, [_ob((1500.0, 150.0))])  # already behind
-    # a mover 800 mm beside the path walking toward it at 300 mm/s crosses it within 3 s
-    assert rp.conflicts(ref, 0.0, pose, [_ob((1500.0, 800.0), velocity=(0.0, -300.0))])
-    assert not rp.conflicts(ref, 0.0, pose, [_ob((1500.0, 800.0), velocity=(0.0, 300.0))])
+    # a mover 800 mm beside the path walking toward it at 300 mm/s crosses it within 3 s, where
+    # the robot gets about then (x = 500 mm, 2.5 s at 200 mm/s)
+    assert rp.conflicts(ref, 0.0, pose, [_ob((500.0, 800.0), velocity=(0.0, -300.0))])
+    assert not rp.conflicts(ref, 0.0, pose, [_ob((500.0, 800.0), velocity=(0.0, 300.0))])
     # the new path goes around the predicted sweep too
     r = rp.replan(pose, [_ob((1500.0, 800.0), velocity=(0.0, -300.0))], start_speed_mm_s=150.0)
     assert r.ok and r.reference is not None and len(r.circles) > 1
     assert not rp.conflicts(r.reference, 0.0, pose, [_ob((1500.0, 800.0), velocity=(0.0, -300.0))])
     assert r.plan_time_ms < 1000.0
+
+
+def test_the_path_is_kept_while_the_stretch_ahead_stays_valid():
+    """Hysteresis: only the rest of the path within the look-ahead is checked; a mover is checked
+    against when the robot gets there (the old rule replanned for both: back and forth)."""
+    rp = Replanner(Map.build([], Bounds(-1000, -1500, 4000, 1500)), (3000.0, 0.0), margin_mm=20.0,
+                   horizon_s=3.0, lookahead_mm=1500.0)
+    ref = _line_ref()
+    pose = (0.0, 0.0, 0.0)
+    far = _ob((2500.0, 0.0))  # on the path, 2.5 m ahead: checked again when nearer
+    assert not rp.conflicts(ref, 0.0, pose, [far])
+    assert rp.conflicts(ref, 1200.0, (1200.0, 0.0, 0.0), [far])
+    # a mover crossing 1500 mm ahead now, gone long before the robot gets there (7.5 s)
+    crossing = _ob((1500.0, 300.0), velocity=(0.0, -300.0))
+    assert not rp.conflicts(ref, 0.0, pose, [crossing])
+    # a mover walking down the path toward the robot meets it
+    assert rp.conflicts(ref, 0.0, pose, [_ob((1400.0, 0.0), velocity=(-150.0, 0.0))])
+
+
+def test_a_cluster_grown_over_the_robot_conflicts_only_with_a_path_going_deeper():
+    rp = Replanner(Map.build([], Bounds(-1000, -1500, 4000, 1500)), (3000.0, 0.0), margin_mm=20.0)
+    ref = _line_ref()
+    # the robot at x = 0 already 40 mm inside a cluster's margin behind and beside it; the path leads away
+    inside = _ob((-150.0, 120.0), radius=150.0)
+    assert not rp.conflicts(ref, 0.0, (0.0, 0.0, 0.0), [inside])
+    # the same cluster ahead: the path goes into it
+    assert rp.conflicts(ref, 0.0, (0.0, 0.0, 0.0), [_ob((150.0, 120.0), radius=150.0)])
 
 
 def test_new_reference_starts_at_the_current_speed():
@@ -272,3 +300,98 @@ def test_the_sim_backend_keeps_the_newest_sensor_readings_and_drops_bad_ones():
         hal._on_proximity(_Sample(bad))
     assert hal.ultrasonic_reading()[0] == ranges and hal.proximity() == (0, 0, 10, 900, 0, 0, 0, 0)
     assert hal.sensor_drops == 12
+
+
+# -- the safety layer on the wheel command; the stop; the replanning latency --------------------------------
+def test_safety_checks_the_controllers_translation_while_the_reference_turns_on_the_spot():
+    """At the corner the reference turns on the spot (v = 0), but the robot is 60 mm behind it, so
+    the tracking controller drives forward while turning: with something 9 mm ahead the command
+    must not translate toward it (the old check looked at the reference's v = 0: free)."""
+    clock = ManualClock()
+    ref = Reference([Line((0.0, 0.0), (300.0, 0.0)), Line((300.0, 0.0), (300.0, 2000.0))],
+                    cruise_speed_mm_s=200.0, start_point=(0.0, 0.0), heading=0.0)
+    run = MissionRun("m", ref, mission_controller("smc", 200.0), (300.0, 2000.0), clock=clock,
+                     safety=SafetyMonitor())
+    forward = []
+    for k in range(400):
+        now = clock.monotonic()
+        rs = ref.sample(now)
+        turning = rs.v == 0.0 and rs.w != 0.0 and rs.x > 299.0
+        pose = (rs.x - 60.0, 0.0, rs.theta) if turning else (rs.x, rs.y, rs.theta)
+        if turning:
+            run.feed_proximity(now, _ir(front=850))  # ~9 mm ahead of the front sensor
+        vl, vr = run.tick(RobotSample(pose, (0.0, 0.0), now), now)
+        if turning:
+            forward.append(0.5 * (vl + vr))
+        clock.advance(0.02)
+        if len(forward) >= 10:
+            break
+    assert len(forward) >= 10
+    assert max(forward) <= 1e-9, forward
+
+
+def test_a_stop_ends_the_translation_first_and_brakes_the_turn_symmetrically():
+    """A robot turning left while going forward at 30 mm/s is stopped: the command is the turn on
+    the spot of its current wheel speeds, so both wheels brake alike (by 30 mm/s each) and the
+    translation ends at the full acceleration limit; setting both wheels to zero would brake the
+    outer one 260 mm/s and the inner one 200 mm/s: it would go on translating."""
+    clock = ManualClock()
+    ref = _line_ref(2000.0)
+    run = MissionRun("m", ref, mission_controller("smc", 200.0), (2000.0, 0.0), clock=clock, safety=SafetyMonitor())
+    run.tick(RobotSample((0.0, 0.0, 0.0), (0.0, 0.0), 0.0), 0.0)
+    clock.set(0.02)
+    run.feed_proximity(0.02, _ir(front=900))  # ~6 mm ahead
+    moving = RobotSample((0.0, 0.0, 0.0), (30.0, 460.0 / run.robot.wheel_distance_mm), 0.02, wheels=(-200.0, 260.0))
+    vl, vr = run.tick(moving, 0.02)
+    assert abs(vl + vr) < 1e-9 and abs(vr - 230.0) < 1e-9
+    assert abs((vl - -200.0) - (vr - 260.0)) < 1e-9  # both wheels change alike
+    # once still, the turn changes by at most the acceleration limit per tick
+    clock.set(0.04)
+    vl2, vr2 = run.tick(RobotSample((0.0, 0.0, 0.0), (0.0, 0.0), 0.04, wheels=(0.0, 0.0)), 0.04)
+    assert abs(vl2 + vr2) < 1e-9 and abs(vr2 - 230.0) <= run.robot.max_accel_mm_s2 * 0.02 + 1e-9
+
+
+def test_something_closing_in_from_the_side_stops_the_translation():
+    """A mover arrives from the right while the robot drives forward: outside the swept corridor,
+    but the IR ring sees the return closing in; the robot is stopped before it arrives (a mover
+    walking into a still robot is not the robot's fault)."""
+    sm = SafetyMonitor()
+    right = lambda v: [0, 0, 0, 0, 0, v, 0, 0]  # noqa: E731 - the right (-90 degrees) sensor
+    sm.add_proximity(0.0, right(200))  # ~66 mm
+    sm.add_proximity(0.1, right(400))  # ~45 mm: closing at ~210 mm/s
+    assert sm.check(0.1, 100.0, 0.0).zone != "stop"  # at 90 degrees: forward motion does not close on it
+    sm.add_proximity(0.2, right(600))  # ~27 mm
+    assert sm.approaching(0.2)
+    # the mover arrives on the right-front: the robot drives toward its side
+    sm2 = SafetyMonitor()
+    front_right = lambda v: [0, 0, 0, 0, v, 0, 0, 0]  # noqa: E731
+    sm2.add_proximity(0.0, front_right(150))
+    sm2.add_proximity(0.1, front_right(450))  # ~40 mm, closing at ~300 mm/s
+    v = sm2.check(0.1, 30.0, 0.0)
+    assert v.zone == "stop" and "closing" in v.reason
+    assert sm2.check(0.1, -30.0, 0.0).zone == "free"  # backing away from it
+
+
+def test_replan_latency_runs_from_the_triggering_readings_stamp_and_decisions_need_fresh_data():
+    clock = ManualClock()
+    known = Map.build([], Bounds(-500, -1500, 3500, 1500))
+    ref = _line_ref(3000.0)
+    per = Perception(known)
+    rp = Replanner(known, (3000.0, 0.0), margin_mm=10.0)
+    run = MissionRun("m", ref, mission_controller("smc", 200.0), (3000.0, 0.0), world=known, clock=clock,
+                     perception=per, replanner=rp)
+    pose = (0.0, 0.0, 0.0)
+    run.tick(RobotSample(pose, (0.0, 0.0), 0.0), 0.0)
+    # a box 600 mm ahead, in a reading taken 60 ms before the tick that gets it
+    clock.set(0.1)
+    run.feed_ultrasonic(0.04, [None, None, 600.0, None, None])
+    run.tick(RobotSample(pose, (0.0, 0.0), 0.1), 0.1)
+    assert run.replans == 1 and len(run.replan_latencies_ms) == 1
+    lat = run.replan_latencies_ms[0]
+    assert 60.0 <= lat < 60.0 + 1000.0  # the age at the tick plus the tick's compute (no timing target here)
+    # no new reading: no replanning decision, whatever the sensed obstacles do
+    n = per.updates
+    for k in range(2, 10):
+        clock.set(0.1 + 0.02 * k)
+        run.tick(RobotSample(pose, (0.0, 0.0), clock.monotonic()), clock.monotonic())
+    assert run.replans == 1 and per.updates == n

@@ -7,8 +7,9 @@ margin of a sensed obstacle?", for a moving obstacle anywhere it will be over th
 mission's planner on the known map plus the sensed obstacles as circles (a moving one as a row
 of circles along its predicted sweep), within a :class:`~nav.planners.base.Budget` of
 ``budget_s`` (well under a control period: the paper's strategies take about a millisecond;
-``auto`` falls back to the exact planner). Circles that would overlap the robot's own disk are
-shrunk to leave it free (the robot cannot be inside something: the estimate is too big there).
+``auto`` falls back to the exact planner). A circle that would overlap the robot's own disk is
+cut to its far side (the robot cannot be inside something: the estimate is too big there, but the
+thing is on that side).
 
 The new reference starts at the robot's pose and at the current reference speed
 (:class:`~nav.tracking.reference.Reference` ``start_speed_mm_s``), so the commanded speed does
@@ -69,7 +70,8 @@ class Replanner:
     while it stays valid); ``time_slack_s``: a moving obstacle is checked against a path point
     at the times the robot may be there (see :meth:`conflicts`); ``inside_tolerance_mm``: with
     the robot already within the margin of an obstacle, a path only conflicts with it where it
-    goes this much deeper."""
+    goes this much deeper; ``stuck_replan_s``: a robot held this long by the safety layer on a
+    path without conflict plans again from where it stands (every ``wait_period_s``)."""
 
     def __init__(
         self,
@@ -95,6 +97,7 @@ class Replanner:
         lookahead_mm: float = 1500.0,
         time_slack_s: float = 1.0,
         inside_tolerance_mm: float = 30.0,
+        stuck_replan_s: float = 1.0,
     ) -> None:
         if not (budget_s > 0 and horizon_s >= 0 and sweep_step_s > 0 and check_step_mm > 0):
             raise ValueError("Replanner: budget_s, sweep_step_s, check_step_mm must be > 0 and horizon_s >= 0")
@@ -120,6 +123,7 @@ class Replanner:
         self.lookahead_mm = float(lookahead_mm)
         self.time_slack_s = float(time_slack_s)
         self.inside_tolerance_mm = float(inside_tolerance_mm)
+        self.stuck_replan_s = float(stuck_replan_s)
         # the planners are imported on first use: import them now, not in the first replanning
         import nav.planners.free_segments  # noqa: F401
         import nav.planners.optimal  # noqa: F401
@@ -206,8 +210,8 @@ class Replanner:
     # -- planning ----------------------------------------------------------------------------------
     def circles(self, sensed: Sequence[SensedObstacle], start: tuple[float, float]) -> list[CircleObstacle]:
         """The sensed obstacles as circles for the planner: one per static obstacle, a row along
-        the sweep of a moving one; shrunk to leave the robot's disk at ``start`` free (dropped
-        when too small)."""
+        the sweep of a moving one; one over the robot's disk at ``start`` is cut to its far side
+        (the circle between the robot's rim and the far edge; dropped when too small)."""
         R = self.robot.radius_mm
         out = []
         for ob in sensed:
@@ -216,7 +220,17 @@ class Replanner:
             for k in range(n + 1):
                 f = k / n if n else 0.0
                 c = (a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]))
-                r = min(ob.radius + self.inflate_mm, math.hypot(c[0] - start[0], c[1] - start[1]) - R - 1.0)
+                r = ob.radius + self.inflate_mm
+                d = math.hypot(c[0] - start[0], c[1] - start[1])
+                if d - r < R + 1.0:
+                    # over the robot's disk: keep the far side (where the thing is), drop the part
+                    # over the robot -- a circle shrunk about its own centre would vanish and the
+                    # planner would route the robot straight through what stops it
+                    if d < 1e-6:
+                        continue
+                    r = 0.5 * (d + r - R - 1.0)
+                    ux, uy = (c[0] - start[0]) / d, (c[1] - start[1]) / d
+                    c = (start[0] + ux * (R + 1.0 + r), start[1] + uy * (R + 1.0 + r))
                 if r >= 10.0:
                     out.append(CircleObstacle(ob.id if n == 0 else f"{ob.id}@{k}", c, r))
         return out

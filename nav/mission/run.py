@@ -244,6 +244,7 @@ class MissionRun:
         self._sensor_stamp: float | None = None  # the newest IR / ultrasonic stamp fed (s)
         self._checked_stamp: float | None = None  # the newest one a replanning decision used
         self._latency_trigger: float | None = None
+        self._tick_dt = 0.02  # the control period (s), as measured between ticks
 
     # -- clock ---------------------------------------------------------------------------------
     def mission_time(self, now: float | None = None) -> float:
@@ -336,11 +337,14 @@ class MissionRun:
             return
         self._seen_version = per.version
         sensed = per.obstacles(now)
-        if not sensed:
-            return
         s_from = self.last.refstate.s if self.last.refstate is not None and self.last.source is not None else 0.0
         hits = rp.conflicts(self.reference, s_from, pose, sensed)
-        if hits:
+        held = self._blocked_since is not None and now - self._blocked_since >= rp.stuck_replan_s
+        if held and not hits and now - self._last_try >= rp.wait_period_s:
+            # the safety layer has held the robot for a while on a path that looks valid: plan again
+            # from where it stands (a way round, or a back-out move; no path: wait)
+            self._try_replan(now, pose, sensed, stamp, 0.0)
+        elif hits:
             self._try_replan(now, pose, sensed, stamp, self._v_eff, hits)
 
     def _try_replan(self, now: float, pose, sensed, trigger: float, speed: float, hits=()) -> None:
@@ -402,7 +406,11 @@ class MissionRun:
         stop = False
         target = 1.0
         if self.safety is not None:
-            v = self.safety.check(now, ahead.v, ahead.w)
+            # the braking distance for the speed the robot drives at (the reference's scaled by the
+            # governor) plus what it can gain before the next tick: a robot held by a stop must not
+            # stay held by the braking distance of the cruise speed it does not drive at
+            brake = abs(ahead.v) * self._rate + ref.accel * 2.0 * max(dt, self._tick_dt)
+            v = self.safety.check(now, ahead.v, ahead.w, brake)
             self.safety_verdict = v
             if v.zone == "stop":
                 stop, target = True, 0.0
@@ -434,14 +442,21 @@ class MissionRun:
         assert sm is not None
         L = self.robot.wheel_distance_mm
         v, w = 0.5 * (vl + vr), (vr - vl) / L
-        verdict = sm.check(now, v, w)
         vm, wm = float(measured[0]), float(measured[1])
-        if abs(vm) >= sm.moving_mm_s and (abs(v) < sm.moving_mm_s or vm * v > 0.0) and verdict.zone != "stop":
+        # the braking distance for the speed the wheels can reach by the next tick or two
+        reach = abs(vm) + 2.0 * self.robot.max_accel_mm_s2 * self._tick_dt
+        verdict = sm.check(now, v, w, reach)
+        # the measured motion too, whatever the command's sign: a robot still rolling toward
+        # something while the command reverses is stopped at once (both wheels brake alike)
+        if abs(vm) >= sm.moving_mm_s and verdict.zone != "stop":
             other = sm.check(now, vm, wm)
             if other.limit_mm_s < verdict.limit_mm_s:
                 verdict = other
         if verdict.zone == "stop":
             self.safety_verdict = verdict
+            return vl, vr, True
+        if abs(v) < sm.moving_mm_s and v != 0.0 and sm.approaching(now):
+            # turning on the spot with a creep of translation while something closes in: none
             return vl, vr, True
         if abs(v) > verdict.limit_mm_s:
             self.safety_verdict = verdict
@@ -449,14 +464,20 @@ class MissionRun:
             vl, vr = unicycle_to_wheels(v, w, L)
         return vl, vr, False
 
-    def _stop_wheels(self, dt: float) -> tuple[float, float]:
-        """The wheel speeds (mm/s) of a stop that ends the translation first: the last command's
-        turn on the spot part, slowed by the wheels' acceleration limit (both wheels brake at
-        once: a turning robot whose wheels were set to zero would go on translating until the
-        slower wheel stopped). A disk turning on the spot moves no rim point toward anything."""
-        pl, pr = self.last.wheels
-        u = 0.5 * (pr - pl)
-        u = math.copysign(max(abs(u) - self.robot.max_accel_mm_s2 * dt, 0.0), u)
+    def _stop_turn(self, dt: float, u_mm_s: float, wheels) -> tuple[float, float]:
+        """The wheel speeds (mm/s) of a stop that ends the translation first: a turn on the spot
+        (-u, u). While the robot still translates (measured ``wheels``), ``u`` is its current turn
+        part, so both wheels brake alike at the full acceleration limit (setting both to zero from
+        a turn, or asking a new turn, brakes one wheel less: the robot goes on translating); once
+        still, ``u`` moves from the last command's toward ``u_mm_s`` by at most the limit."""
+        ml, mr = wheels
+        if abs(0.5 * (ml + mr)) > 5.0:
+            u = 0.5 * (mr - ml)
+        else:
+            pl, pr = self.last.wheels
+            u0 = 0.5 * (pr - pl)
+            du = self.robot.max_accel_mm_s2 * max(dt, 0.0)
+            u = min(max(u_mm_s, u0 - du), u0 + du)
         return -u, u
 
     # -- one tick ------------------------------------------------------------------------------
@@ -471,6 +492,8 @@ class MissionRun:
         t = self.mission_time(now)
         dt = 0.0 if self._last_t is None else max(t - self._last_t, 0.0)
         self._last_t = t
+        if dt > 0.0:
+            self._tick_dt = min(dt, 0.1)
         x, y, th = sample.pose
         self.xy.append((x, y))
         cfg = self.cfg
@@ -487,23 +510,29 @@ class MissionRun:
             self.perception.add_pose(sample.stamp, sample.pose)
             self.perception.update(now)
         held = False
+        spin = False  # a safety stop: no translation, the controller's turn on the spot goes on
         if self.phase == "tracking":
             self._replan_step(now, pose)
             ref, held = self._govern(now, dt)
             cmd = self.controller.compute_command(pose, sample.velocity, ref)
+            spin = held
         else:
             self._ref_t += dt
             ref, cmd = step(self.controller, self.reference, self._ref_t, pose, sample.velocity)
         vl, vr = cmd.vl, cmd.vr
         if self.phase == "tracking" and not (self.waiting or held) and self.safety is not None:
-            vl, vr, held = self._filter_command(now, vl, vr, sample.velocity)
-            if held:
-                self._rate = 0.0  # the reference waits for the robot
+            vl, vr, spin = self._filter_command(now, vl, vr, sample.velocity)
+            if spin and abs(ref.v) >= self.safety.moving_mm_s:
+                self._rate = 0.0  # a reference that translates waits for the robot
+                held = True
         gc = self.goal_checker
         blocked = self.phase == "tracking" and (self.waiting or held)
         self.backing = False
+        if spin or blocked:
+            # a disk turning on the spot moves no rim point toward anything: the stop keeps the
+            # controller's turn (none while waiting), both wheels changing alike
+            vl, vr = self._stop_turn(dt, 0.5 * (vr - vl) if spin else 0.0, wheels)
         if blocked:
-            vl, vr = self._stop_wheels(dt)
             if self.waiting and self._too_close(now, pose):
                 vl = vr = -self.standoff_speed_mm_s
                 self.backing = True

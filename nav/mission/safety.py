@@ -82,6 +82,9 @@ class SafetyMonitor:
         near_memory_mm: float = 450.0,
         near_memory_s: float = 1.0,
         stale_s: float = 0.5,
+        approach_mm: float = 60.0,
+        approach_min_mm_s: float = 30.0,
+        approach_ttc_s: float = 0.6,
         enabled: bool = True,
     ) -> None:
         for name, v in (("stop_mm", stop_mm), ("slow_mm", slow_mm), ("decel_mm_s2", decel_mm_s2)):
@@ -106,8 +109,12 @@ class SafetyMonitor:
         self.near_memory_mm = float(near_memory_mm)
         self.near_memory_s = float(near_memory_s)
         self.stale_s = float(stale_s)
+        self.approach_mm = float(approach_mm)
+        self.approach_min_mm_s = float(approach_min_mm_s)
+        self.approach_ttc_s = float(approach_ttc_s)
         self.enabled = bool(enabled)
         self._ir: tuple[float, tuple] | None = None
+        self._ir_prev: tuple[float, tuple] | None = None
         self._us: tuple[float, tuple] | None = None
         # per ultrasonic sensor: (stamp, range mm, odometry distance at the stamp) of its last close echo
         self._near: list[tuple[float, float, float] | None] = [None] * len(US_BEARINGS_RAD)
@@ -119,7 +126,10 @@ class SafetyMonitor:
     # -- inputs ------------------------------------------------------------------------------------
     def add_proximity(self, stamp: float, values) -> None:
         if values is not None and len(values) == len(IR_BEARINGS_RAD):
-            if self._ir is None or stamp >= self._ir[0]:
+            if self._ir is None or stamp > self._ir[0]:
+                self._ir_prev = self._ir
+                self._ir = (float(stamp), tuple(values))
+            elif stamp == self._ir[0]:
                 self._ir = (float(stamp), tuple(values))
 
     def add_ultrasonic(self, stamp: float, ranges_mm) -> None:
@@ -133,9 +143,12 @@ class SafetyMonitor:
                 self._near[k] = (float(stamp), float(r), self._odo)
 
     # -- the verdict -------------------------------------------------------------------------------
-    def check(self, now: float, v_mm_s: float, w_rad_s: float) -> SafetyVerdict:
+    def check(self, now: float, v_mm_s: float, w_rad_s: float, brake_speed_mm_s: float | None = None) -> SafetyVerdict:
         """The verdict for driving at (``v_mm_s``, ``w_rad_s``) now (the commanded or reference
-        velocity: the motion about to happen)."""
+        velocity: the motion about to happen). ``brake_speed_mm_s``: the speed the braking
+        distance is computed for (default ``|v_mm_s|``; the command's speed may be far from what
+        the wheels can reach before the next tick: a tracking controller catching up asks for
+        more than the robot drives)."""
         if self._odo_t is not None and now > self._odo_t:
             self._odo += abs(v_mm_s) * (now - self._odo_t)
         self._odo_t = now
@@ -146,16 +159,15 @@ class SafetyMonitor:
         # tightly mostly rotates in place (which sweeps nothing new), so a sharp turn must not
         # swing the corridor onto what is beside the robot
         turn = max(-MAX_TURN_RAD, min(MAX_TURN_RAD, 0.5 * w_rad_s * self.turn_lookahead_s))
-        direction = turn * (1.0 if v_mm_s >= 0 else -1.0)
-        if v_mm_s < 0:
-            direction += math.pi
+        turn *= 1.0 if v_mm_s >= 0 else -1.0
+        base = math.pi if v_mm_s < 0 else 0.0
         nearest, who = math.inf, None
         R = self.robot.radius_mm
         if self._ir is not None and now - self._ir[0] <= self.stale_s:
             for k, (val, b) in enumerate(zip(self._ir[1], IR_BEARINGS_RAD)):
                 if not isinstance(val, (int, float)) or not math.isfinite(val) or val < self.ir_min_value:
                     continue
-                gap = self._gap(R + ir_distance_mm(val, self.ir_range_mm), (b,), direction)
+                gap = self._turned_gap(R + ir_distance_mm(val, self.ir_range_mm), (b,), base, turn, v_mm_s)
                 if gap < nearest:
                     nearest, who = gap, _IR_NAMES[k]
         if v_mm_s > 0:
@@ -170,10 +182,15 @@ class SafetyMonitor:
                         continue
                     d = max(mem[1] - (self._odo - mem[2]), 0.0)  # blind below 250 mm: remembered
                 cone = tuple(b + self.us_half_width_rad * j / 3.0 for j in range(-3, 4))
-                gap = self._gap(R + d, cone, direction)
+                gap = self._turned_gap(R + d, cone, base, turn, v_mm_s)
                 if gap < nearest:
                     nearest, who = gap, _US_NAMES[k]
-        speed = abs(v_mm_s)
+        # something closing in on the side the robot translates toward (a mover from the side:
+        # outside the swept corridor, but the robot must be still when it arrives)
+        for b, d, c in self.approaching(now):
+            if math.cos(b - base) > 0.1 and d < nearest:
+                nearest, who = 0.0, f"{_IR_NAMES[IR_BEARINGS_RAD.index(b)]} (closing in at {c:.0f} mm/s, {d:.0f} mm)"
+        speed = abs(v_mm_s) if brake_speed_mm_s is None else min(abs(v_mm_s), abs(float(brake_speed_mm_s)))
         stop_at = self.stop_mm + speed * speed / (2.0 * self.decel)
         if nearest <= stop_at:
             self.stops += self.last.zone != "stop"
@@ -186,6 +203,41 @@ class SafetyMonitor:
         else:
             self.last = SafetyVerdict(math.inf, "free", nearest)
         return self.last
+
+    def approaching(self, now: float) -> list[tuple[float, float, float]]:
+        """The IR returns closing in on the robot: (bearing rad, distance mm from the sensor,
+        closing speed mm/s) for each sensor whose return, in the last two readings, came nearer
+        than ``approach_mm`` at ``approach_min_mm_s`` or more, contact within ``approach_ttc_s``
+        (whatever moves: the robot or the thing)."""
+        cur, prev = self._ir, self._ir_prev
+        if not self.enabled or cur is None or prev is None or now - cur[0] > self.stale_s:
+            return []
+        dt = cur[0] - prev[0]
+        if not 0.0 < dt <= 0.3:
+            return []
+        out = []
+        for v1, v0, b in zip(cur[1], prev[1], IR_BEARINGS_RAD):
+            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (v1, v0)):
+                continue
+            if v1 < self.ir_min_value:
+                continue
+            d1 = ir_distance_mm(v1, self.ir_range_mm)
+            d0 = ir_distance_mm(v0, self.ir_range_mm) if v0 >= self.ir_min_value else self.ir_range_mm
+            c = (d0 - d1) / dt
+            if d1 <= self.approach_mm and c >= self.approach_min_mm_s and d1 <= c * self.approach_ttc_s:
+                out.append((b, d1, c))
+        return out
+
+    def _turned_gap(self, rho: float, bearings, base: float, turn: float, v_mm_s: float) -> float:
+        """:meth:`_gap` along the motion direction turned by as much of ``turn`` as the robot
+        turns before its rim gets there (the time to drive the gap, over ``turn_lookahead_s``): a
+        thing 2 mm beside the robot is reached within millimetres of driving, before the heading
+        turns toward it, so a turn toward it does not make it "ahead"."""
+        g = self._gap(rho, bearings, base + turn)
+        if turn == 0.0 or not math.isfinite(g):
+            return min(g, self._gap(rho, bearings, base)) if turn != 0.0 else g
+        frac = min(1.0, g / max(abs(v_mm_s), 1e-9) / max(self.turn_lookahead_s, 1e-9))
+        return self._gap(rho, bearings, base + turn * frac)
 
     def _gap(self, rho: float, bearings, direction: float) -> float:
         """How far (mm) the rim may move along ``direction`` before it reaches a return at

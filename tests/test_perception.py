@@ -359,9 +359,14 @@ def test_something_closing_in_from_the_side_stops_the_translation():
     right = lambda v: [0, 0, 0, 0, 0, v, 0, 0]  # noqa: E731 - the right (-90 degrees) sensor
     sm.add_proximity(0.0, right(200))  # ~66 mm
     sm.add_proximity(0.1, right(400))  # ~45 mm: closing at ~210 mm/s
-    assert sm.check(0.1, 100.0, 0.0).zone != "stop"  # at 90 degrees: forward motion does not close on it
+    v = sm.check(0.1, 100.0, 0.0)  # beside the robot: outside the corridor, but it comes at the robot
+    assert v.zone == "stop" and "closing" in v.reason
     sm.add_proximity(0.2, right(600))  # ~27 mm
     assert sm.approaching(0.2)
+    behind = SafetyMonitor()
+    behind.add_proximity(0.0, [0, 0, 0, 0, 0, 0, 0, 200])
+    behind.add_proximity(0.1, [0, 0, 0, 0, 0, 0, 0, 400])
+    assert behind.check(0.1, 100.0, 0.0).zone == "free"  # from behind: the robot drives away from it
     # the mover arrives on the right-front: the robot drives toward its side
     sm2 = SafetyMonitor()
     front_right = lambda v: [0, 0, 0, 0, v, 0, 0, 0]  # noqa: E731

@@ -82,7 +82,7 @@ class SafetyMonitor:
         near_memory_mm: float = 450.0,
         near_memory_s: float = 1.0,
         stale_s: float = 0.5,
-        approach_mm: float = 60.0,
+        approach_mm: float = 90.0,
         approach_min_mm_s: float = 30.0,
         approach_ttc_s: float = 0.6,
         enabled: bool = True,
@@ -185,10 +185,11 @@ class SafetyMonitor:
                 gap = self._turned_gap(R + d, cone, base, turn, v_mm_s)
                 if gap < nearest:
                     nearest, who = gap, _US_NAMES[k]
-        # something closing in on the side the robot translates toward (a mover from the side:
-        # outside the swept corridor, but the robot must be still when it arrives)
+        # something closing in from ahead or the side (up to ~100 degrees off the motion: a mover
+        # from the side is outside the swept corridor, but where it touches is not known and the
+        # robot must be still when it arrives)
         for b, d, c in self.approaching(now):
-            if math.cos(b - base) > 0.1 and d < nearest:
+            if math.cos(b - base) > -0.2 and d < nearest:
                 nearest, who = 0.0, f"{_IR_NAMES[IR_BEARINGS_RAD.index(b)]} (closing in at {c:.0f} mm/s, {d:.0f} mm)"
         speed = abs(v_mm_s) if brake_speed_mm_s is None else min(abs(v_mm_s), abs(float(brake_speed_mm_s)))
         stop_at = self.stop_mm + speed * speed / (2.0 * self.decel)
@@ -206,9 +207,9 @@ class SafetyMonitor:
 
     def approaching(self, now: float) -> list[tuple[float, float, float]]:
         """The IR returns closing in on the robot: (bearing rad, distance mm from the sensor,
-        closing speed mm/s) for each sensor whose return, in the last two readings, came nearer
-        than ``approach_mm`` at ``approach_min_mm_s`` or more, contact within ``approach_ttc_s``
-        (whatever moves: the robot or the thing)."""
+        closing speed mm/s) for each sensor with a return in both of the last two readings that
+        came nearer than ``approach_mm`` at ``approach_min_mm_s`` or more, contact within
+        ``approach_ttc_s`` (whatever moves: the robot or the thing)."""
         cur, prev = self._ir, self._ir_prev
         if not self.enabled or cur is None or prev is None or now - cur[0] > self.stale_s:
             return []
@@ -219,10 +220,10 @@ class SafetyMonitor:
         for v1, v0, b in zip(cur[1], prev[1], IR_BEARINGS_RAD):
             if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (v1, v0)):
                 continue
-            if v1 < self.ir_min_value:
+            if v1 < self.ir_min_value or v0 < self.ir_min_value:
                 continue
             d1 = ir_distance_mm(v1, self.ir_range_mm)
-            d0 = ir_distance_mm(v0, self.ir_range_mm) if v0 >= self.ir_min_value else self.ir_range_mm
+            d0 = ir_distance_mm(v0, self.ir_range_mm)
             c = (d0 - d1) / dt
             if d1 <= self.approach_mm and c >= self.approach_min_mm_s and d1 <= c * self.approach_ttc_s:
                 out.append((b, d1, c))

@@ -84,6 +84,12 @@ class OfflineConfig:
     #: (a planning cut short on a busy core), so it is generous here and the latency measured
     #: (the replan_latency_ms figures) says whether it would have fitted. None: the replanner's.
     replan_budget_s: float | None = 1.0
+    #: the replan latency (``MissionRun.replan_latencies_ms``): the triggering reading's age on the
+    #: simulated clock when the tick that uses it starts, plus that tick's compute up to the command
+    #: on the new path, measured as the thread's CPU time (True: what it costs on a core of its
+    #: own; on the shared machine wall time also counts the other processes' time slices) or wall
+    #: time (False)
+    latency_cpu_time: bool = True
 
 
 @dataclass
@@ -281,7 +287,8 @@ class PipelineDriver(BlindDriver):
             goal_checker=GoalChecker(tolerance_mm=cfg.tolerance_mm),
             progress_checker=ProgressChecker(diverge_mm=cfg.diverge_mm, goal_timeout_s=cfg.goal_timeout_s),
             config=RunConfig(trace_period_s=0.1, state_period_s=0.2),
-            robot=ctx.robot, world=ctx.known_map, clock=ctx.clock, back_out=move, **parts,
+            robot=ctx.robot, world=ctx.known_map, clock=ctx.clock, back_out=move,
+            compute_clock=_time.thread_time if cfg.latency_cpu_time else _time.perf_counter, **parts,
         )
 
     def proximity(self, stamp: float, values: Sequence[int]) -> None:

@@ -171,6 +171,7 @@ class MissionRun:
         standoff_mm: float = 120.0,
         standoff_speed_mm_s: float = 60.0,
         contact_fault_mm_s: float = 1.0,
+        compute_clock=time.perf_counter,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -215,6 +216,10 @@ class MissionRun:
         #: a contact counts as the robot's fault when its speed toward the thing exceeds this
         #: (mm/s; the robot's residual creep while stopping is not driving into something)
         self.contact_fault_mm_s = float(contact_fault_mm_s)
+        #: the clock (s) the replanning tick's compute is measured with for the latency: wall time
+        #: by default (the service); the offline harness passes the thread's CPU time
+        #: (``time.thread_time``: on a shared machine wall time counts other processes' slices)
+        self.compute_clock = compute_clock
         self.backing = False
         self.replans = 0
         self.waiting = False
@@ -485,7 +490,7 @@ class MissionRun:
         """The wheel speeds (vl, vr) in mm/s for this tick (``now``: default the clock's). May
         set :attr:`outcome` (the wheels are then zero); :meth:`telemetry` describes the tick."""
         now = self.clock.monotonic() if now is None else now
-        wall0 = time.perf_counter()
+        wall0 = self.compute_clock()
         if self.t0 is None:
             self.t0 = now
             self._phase_since = now
@@ -580,10 +585,10 @@ class MissionRun:
                                (vl, vr), ref, cmd, sample, now)
         if self._latency_trigger is not None:
             # replan latency: the triggering reading's age when this tick started (the run's clock)
-            # plus this tick's compute up to the command on the new path (wall clock: perception,
-            # the conflict check, the planning, the controller)
+            # plus this tick's compute up to the command on the new path (``compute_clock``:
+            # perception, the conflict check, the planning, the controller)
             self.replan_latencies_ms.append(max(now - self._latency_trigger, 0.0) * 1e3
-                                            + (time.perf_counter() - wall0) * 1e3)
+                                            + (self.compute_clock() - wall0) * 1e3)
             self._latency_trigger = None
         return vl, vr
 

@@ -49,7 +49,7 @@ def _job(args: tuple[int, str]) -> dict:
 
     seed, policy = args
     case = make_case(seed)
-    cfg = OfflineConfig(seed=seed)
+    cfg = OfflineConfig(seed=seed, max_time_s=time_limit_s(case))
     if policy == "reference":
         res = run_offline(static_world(case.world), case.start, case.goal, "blind", case.world.map, cfg, record=False)
     else:
@@ -58,8 +58,27 @@ def _job(args: tuple[int, str]) -> dict:
             "state": res.outcome.state, "code": res.outcome.code, "time_s": res.time_s,
             "contacts": res.contacts, "contacts_total": res.contacts_total, "replans": res.replans,
             "creep_contacts": sum(1 for e in res.contact_events if 0.0 < e["robot_speed_toward_mm_s"] <= FAULT_MM_S),
-            "blocked_s": res.blocked_s, "latencies_s": res.replan_latencies_s, "perception": res.perception,
+            "blocked_s": res.blocked_s, "limit_s": cfg.max_time_s, "latencies_s": res.replan_latencies_s, "perception": res.perception,
             "wall_s": res.wall_time_s, "sim_s": res.sim_time_s}
+
+
+def time_limit_s(case) -> float:
+    """The time every policy gets on a world (s): 3 times the duration of the known-static plan's
+    reference (planned on the full map, movers removed) plus 60 s -- the same for all policies
+    (the harness's own default gives a driver without a reference 60 s and the pipeline 2 T + 30 s).
+    Waiting for movers at a door or in a corridor takes time; a run that gets there later is
+    slower (the time ratio says by how much), not a failure."""
+    from nav.mission import mission_reference
+    from nav.tracking.reference import plan_backing_out
+    from sim_robot.offline import OfflineConfig
+
+    cfg = OfflineConfig()
+    move, res, _ = plan_backing_out(case.world.map, case.start[:2], case.goal, cfg.planner, margin_mm=cfg.margin_mm)
+    if not res.ok:
+        return 120.0
+    ref = mission_reference(res.segments, case.start, cfg.speed_mm_s, cfg.accel_mm_s2, cfg.tolerance_mm,
+                            back_out=move)
+    return 3.0 * ref.duration_s + 60.0
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -95,6 +114,8 @@ def summarise(rows: list[dict], n_worlds: int) -> tuple[str, dict]:
             if r["state"] != "succeeded":
                 codes[r["code"] or r["state"]] = codes.get(r["code"] or r["state"], 0) + 1
         replans = sum(r["replans"] for r in rs)
+        # the harness's former limit, for comparison: twice the known-static reference's duration T plus 30 s
+        within = sum(1 for r in ok if r.get("limit_s") is None or r["time_s"] <= 2.0 * (r["limit_s"] - 60.0) / 3.0 + 30.0)
         perception = "yes" if all(r["perception"] for r in rs) else ("partly" if any(r["perception"] for r in rs)
                                                                        else "no")
         p50, p99 = _pct(lat, 0.5), _pct(lat, 0.99)
@@ -102,7 +123,8 @@ def summarise(rows: list[dict], n_worlds: int) -> tuple[str, dict]:
         figures[pol] = {"succeeded": len(ok), "runs": len(rs), "fault_contacts": fault, "ratio_median": med,
                         "replans": replans, "latency_p99_ms": None if p99 is None else p99 * 1e3}
         out.append(
-            f"| {pol} | {perception} | {len(ok)}/{len(rs)} ({100.0 * len(ok) / len(rs):.0f} %) | {fault} ({fault_worlds}) | "
+            f"| {pol} | {perception} | {len(ok)}/{len(rs)} ({100.0 * len(ok) / len(rs):.0f} %; {within} within 2 T + 30 s) | "
+            f"{fault} ({fault_worlds}) | "
             f"{sum(r.get('creep_contacts', 0) for r in rs)} | "
             f"{sum(r['contacts_total'] for r in rs)} | {_fmt(med)} ({_fmt(_pct(ratios, 0.9))}) | "
             f"{replans} ({replans / len(rs):.2f}) | "

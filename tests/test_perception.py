@@ -400,3 +400,18 @@ def test_replan_latency_runs_from_the_triggering_readings_stamp_and_decisions_ne
         clock.set(0.1 + 0.02 * k)
         run.tick(RobotSample(pose, (0.0, 0.0), clock.monotonic()), clock.monotonic())
     assert run.replans == 1 and per.updates == n
+
+
+def test_a_cluster_over_the_robot_is_planned_around_on_its_far_side():
+    """A sensed circle whose estimate covers the robot's disk: the planner gets the part beyond
+    the robot's rim (the old circle shrunk about its centre vanished, and the new path led
+    straight into what stopped the robot)."""
+    rp = Replanner(Map.build([], Bounds(-1000, -1500, 4000, 1500)), (3000.0, 0.0), margin_mm=10.0)
+    ob = _ob((60.0, 0.0), radius=120.0)  # centre 60 mm ahead of the robot's centre
+    (c,) = rp.circles([ob], (0.0, 0.0))
+    assert c.radius >= 50.0 and c.center[0] > R  # ahead, clear of the robot's disk
+    assert abs(c.center[0] - c.radius - (R + 1.0)) < 1e-6  # from the rim on
+    assert abs(c.center[0] + c.radius - (60.0 + 120.0 + rp.inflate_mm)) < 1e-6  # to the far edge
+    r = rp.replan((0.0, 0.0, 0.0), [ob])
+    assert r.ok and r.reference is not None
+    assert abs(r.reference.sample(r.reference.duration_s * 0.3).y) > 50.0  # around it, not through

@@ -172,6 +172,8 @@ class MissionRun:
         standoff_speed_mm_s: float = 60.0,
         contact_fault_mm_s: float = 1.0,
         compute_clock=time.perf_counter,
+        near_sensed_mm: float = 100.0,
+        near_sensed_speed_mm_s: float = 80.0,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -220,6 +222,10 @@ class MissionRun:
         #: by default (the service); the offline harness passes the thread's CPU time
         #: (``time.thread_time``: on a shared machine wall time counts other processes' slices)
         self.compute_clock = compute_clock
+        #: the safety filter caps the translation at ``near_sensed_speed_mm_s`` within
+        #: ``near_sensed_mm`` of a sensed obstacle ahead (see :meth:`_near_sensed_cap`)
+        self.near_sensed_mm = float(near_sensed_mm)
+        self.near_sensed_speed_mm_s = float(near_sensed_speed_mm_s)
         self.backing = False
         self.replans = 0
         self.waiting = False
@@ -436,7 +442,7 @@ class MissionRun:
             return raw, stop
         return RefState(raw.x, raw.y, raw.theta, raw.v * r, raw.w * r, raw.v_dot * r, raw.s, raw.done), stop
 
-    def _filter_command(self, now: float, vl: float, vr: float, measured) -> tuple[float, float, bool]:
+    def _filter_command(self, now: float, vl: float, vr: float, measured, pose) -> tuple[float, float, bool]:
         """The safety layer on the wheel command itself (after the controller): the translation
         the controller asks for (which is not the reference's: turning on the spot, the tracking
         controller still drives forward or back to catch up) and the robot's measured one (the
@@ -463,11 +469,38 @@ class MissionRun:
         if abs(v) < sm.moving_mm_s and v != 0.0 and sm.approaching(now):
             # turning on the spot with a creep of translation while something closes in: none
             return vl, vr, True
-        if abs(v) > verdict.limit_mm_s:
+        limit = verdict.limit_mm_s
+        cap = self._near_sensed_cap(now, v, pose)
+        if cap < limit:
+            limit = cap
+            from nav.mission.safety import SafetyVerdict as _Verdict
+
+            verdict = _Verdict(cap, "slow", verdict.distance_mm,
+                                     f"a sensed obstacle within {self.near_sensed_mm:.0f} mm ahead")
+        if abs(v) > limit:
             self.safety_verdict = verdict
-            v = math.copysign(verdict.limit_mm_s, v)
+            v = math.copysign(limit, v)
             vl, vr = unicycle_to_wheels(v, w, L)
         return vl, vr, False
+
+    def _near_sensed_cap(self, now: float, v: float, pose) -> float:
+        """A speed cap (mm/s) near what perception remembers: within ``near_sensed_mm`` of the rim
+        in the half of the plane the robot translates toward, at most ``near_sensed_speed_mm_s``.
+        The raw sensors have blind spots (between the IR ring's axes, the ultrasonic sensors' 250
+        mm dead zone): slow, the IR ring has time to see a corner before the rim gets there. Only a
+        cap, never a stop (a cluster estimated over the robot does not hold it)."""
+        if self.perception is None or abs(v) < 1e-9 or self.near_sensed_mm <= 0.0:
+            return math.inf
+        x, y, th = pose
+        c, sn = math.cos(th), math.sin(th)
+        sign = 1.0 if v > 0 else -1.0
+        R = self.robot.radius_mm
+        for ob in self.perception.obstacles(now):
+            dx, dy = ob.center[0] - x, ob.center[1] - y
+            d = math.hypot(dx, dy)
+            if d - ob.radius - R < self.near_sensed_mm and sign * (dx * c + dy * sn) > 0.3 * d:
+                return self.near_sensed_speed_mm_s
+        return math.inf
 
     def _stop_turn(self, dt: float, u_mm_s: float, wheels) -> tuple[float, float]:
         """The wheel speeds (mm/s) of a stop that ends the translation first: a turn on the spot
@@ -526,7 +559,7 @@ class MissionRun:
             ref, cmd = step(self.controller, self.reference, self._ref_t, pose, sample.velocity)
         vl, vr = cmd.vl, cmd.vr
         if self.phase == "tracking" and not (self.waiting or held) and self.safety is not None:
-            vl, vr, spin = self._filter_command(now, vl, vr, sample.velocity)
+            vl, vr, spin = self._filter_command(now, vl, vr, sample.velocity, pose)
             if spin and abs(ref.v) >= self.safety.moving_mm_s:
                 self._rate = 0.0  # a reference that translates waits for the robot
                 held = True

@@ -406,7 +406,8 @@ def test_a_cluster_over_the_robot_is_planned_around_on_its_far_side():
     """A sensed circle whose estimate covers the robot's disk: the planner gets the part beyond
     the robot's rim (the old circle shrunk about its centre vanished, and the new path led
     straight into what stopped the robot)."""
-    rp = Replanner(Map.build([], Bounds(-1000, -1500, 4000, 1500)), (3000.0, 0.0), margin_mm=10.0)
+    # a generous budget: this is about the geometry (the 12 ms default is a wall-clock limit)
+    rp = Replanner(Map.build([], Bounds(-1000, -1500, 4000, 1500)), (3000.0, 0.0), margin_mm=10.0, budget_s=1.0)
     ob = _ob((60.0, 0.0), radius=120.0)  # centre 60 mm ahead of the robot's centre
     (c,) = rp.circles([ob], (0.0, 0.0))
     assert c.radius >= 50.0 and c.center[0] > R  # ahead, clear of the robot's disk

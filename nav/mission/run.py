@@ -402,7 +402,7 @@ class MissionRun:
             return self.safety.check(now, -self.standoff_speed_mm_s, 0.0).zone == "free"
         return True
 
-    def _govern(self, now: float, dt: float) -> tuple[RefState, bool]:
+    def _govern(self, now: float, dt: float, pose) -> tuple[RefState, bool]:
         """The reference at this tick through the speed governor: the reference time runs at
         ``rate`` (0..1), lowered at once by a safety stop, by at most the robot's deceleration in a
         slow-down, raised by at most the mission's acceleration. Returns the (scaled) reference
@@ -427,6 +427,9 @@ class MissionRun:
                 stop, target = True, 0.0
             elif abs(ahead.v) > v.limit_mm_s:
                 target = v.limit_mm_s / abs(ahead.v)
+            cap = self._near_sensed_cap(now, ahead.v, pose)
+            if not stop and abs(ahead.v) > cap:
+                target = min(target, cap / abs(ahead.v))
         vmax = max(abs(ahead.v), 1.0)
         if stop:
             self._rate = 0.0
@@ -551,7 +554,7 @@ class MissionRun:
         spin = False  # a safety stop: no translation, the controller's turn on the spot goes on
         if self.phase == "tracking":
             self._replan_step(now, pose)
-            ref, held = self._govern(now, dt)
+            ref, held = self._govern(now, dt, pose)
             cmd = self.controller.compute_command(pose, sample.velocity, ref)
             spin = held
         else:

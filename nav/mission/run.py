@@ -19,6 +19,7 @@ rad, rad/s, s.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -181,6 +182,9 @@ class MissionRun:
         standoff_speed_mm_s: float = 60.0,
         contact_fault_mm_s: float = 1.0,
         replan_executor: Any = None,
+        compute_clock=time.perf_counter,
+        near_sensed_mm: float = 100.0,
+        near_sensed_speed_mm_s: float = 80.0,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -225,13 +229,23 @@ class MissionRun:
         #: a contact counts as the robot's fault when its speed toward the thing exceeds this
         #: (mm/s; the robot's residual creep while stopping is not driving into something)
         self.contact_fault_mm_s = float(contact_fault_mm_s)
+        #: the clock (s) the replanning tick's compute is measured with for the latency: wall time
+        #: by default (the service); the offline harness passes the thread's CPU time
+        #: (``time.thread_time``: on a shared machine wall time counts other processes' slices)
+        self.compute_clock = compute_clock
+        #: the safety filter caps the translation at ``near_sensed_speed_mm_s`` within
+        #: ``near_sensed_mm`` of a sensed obstacle ahead (see :meth:`_near_sensed_cap`)
+        self.near_sensed_mm = float(near_sensed_mm)
+        self.near_sensed_speed_mm_s = float(near_sensed_speed_mm_s)
         self.backing = False
         self.replans = 0
         self.waiting = False
         self.blocked_s = 0.0
         self.contacts = 0
         self.contacts_total = 0
-        #: replanning latencies (ms): the sensor sample that triggered it to the first command
+        #: replanning latencies (ms): from the stamp of the sensor reading that triggered it to the
+        #: first command on the new path (the reading's age at the tick's start on the run's clock
+        #: plus the tick's wall-clock compute)
         self.replan_latencies_ms: list[float] = []
         #: Path documents of the replans not yet taken by :meth:`pop_paths` (the service publishes them)
         self.new_paths: list[dict] = []
@@ -259,6 +273,10 @@ class MissionRun:
         self._ir_stamp: float | None = None
         self._us_stamp: float | None = None
         self._v_eff = 0.0
+        self._sensor_stamp: float | None = None  # the newest IR / ultrasonic stamp fed (s)
+        self._checked_stamp: float | None = None  # the newest one a replanning decision used
+        self._latency_trigger: float | None = None
+        self._tick_dt = 0.02  # the control period (s), as measured between ticks
 
     # -- clock ---------------------------------------------------------------------------------
     def mission_time(self, now: float | None = None) -> float:
@@ -292,6 +310,7 @@ class MissionRun:
         if values is None or stamp == self._ir_stamp:
             return
         self._ir_stamp = stamp
+        self._sensor_stamp = stamp if self._sensor_stamp is None else max(self._sensor_stamp, stamp)
         if self.perception is not None:
             self.perception.add_proximity(stamp, values)
         if self.safety is not None:
@@ -302,6 +321,7 @@ class MissionRun:
         if ranges_mm is None or stamp == self._us_stamp:
             return
         self._us_stamp = stamp
+        self._sensor_stamp = stamp if self._sensor_stamp is None else max(self._sensor_stamp, stamp)
         if self.perception is not None:
             self.perception.add_ultrasonic(stamp, ranges_mm)
         if self.safety is not None:
@@ -326,6 +346,11 @@ class MissionRun:
         return self.perception.obstacles(self.clock.monotonic() if now is None else now)
 
     def _replan_step(self, now: float, pose) -> None:
+        """Replanning decisions, taken only on fresh sensor data: at a tick that got a new IR or
+        ultrasonic reading (its stamp is the trigger of a replan: the latency runs from it).
+        Tracking: replan when the rest of the path within the look-ahead conflicts
+        (:meth:`Replanner.conflicts`; the path is kept while it stays valid). Waiting: try again
+        when perception changed or every ``wait_period_s``."""
         per, rp = self.perception, self.replanner
         if per is None or rp is None:
             return
@@ -350,29 +375,30 @@ class MissionRun:
                     return
                 self._apply_replan(r, now, pose, trigger, hits, sensed, now - submitted)
             return
+        stamp = self._sensor_stamp
+        if stamp is None or stamp == self._checked_stamp:
+            return
+        self._checked_stamp = stamp
         changed = per.version != self._seen_version
         if self.waiting:
             if not changed and now - self._last_try < rp.wait_period_s:
                 return
             self._seen_version = per.version
-            sensed = per.obstacles(now)
-            self._try_replan(now, pose, sensed, per.version_stamp if changed else now, 0.0)
+            self._try_replan(now, pose, per.obstacles(now), stamp, 0.0)
             return
         if now - self._last_try < rp.min_interval_s:
             return
-        fresh = changed or per.updates != self._seen_updates
-        if not fresh and now - self._last_check < rp.check_period_s:
-            return
-        self._last_check = now
         self._seen_version = per.version
-        self._seen_updates = per.updates
         sensed = per.obstacles(now)
-        if not sensed:
-            return
         s_from = self.last.refstate.s if self.last.refstate is not None and self.last.source is not None else 0.0
         hits = rp.conflicts(self.reference, s_from, pose, sensed)
-        if hits:
-            self._try_replan(now, pose, sensed, max(o.last_seen for o in hits), self._v_eff, hits)
+        held = self._blocked_since is not None and now - self._blocked_since >= rp.stuck_replan_s
+        if held and not hits and now - self._last_try >= rp.wait_period_s:
+            # the safety layer has held the robot for a while on a path that looks valid: plan again
+            # from where it stands (a way round, or a back-out move; no path: wait)
+            self._try_replan(now, pose, sensed, stamp, 0.0)
+        elif hits:
+            self._try_replan(now, pose, sensed, stamp, self._v_eff, hits)
 
     def _try_replan(self, now: float, pose, sensed, trigger: float, speed: float, hits=()) -> None:
         rp = self.replanner
@@ -412,8 +438,10 @@ class MissionRun:
             self.waiting = False
             self.goal_checker.reset()
             self.new_paths.append(r.document)
-            extra = r.plan_time_ms if elapsed is None else 0.0
-            self.replan_latencies_ms.append(max(now - trigger, 0.0) * 1e3 + extra)
+            # completed at the end of the tick, when the first command on the new path is out (off
+            # the tick: ``now`` is already the first tick on the new path, the planning's wall time is
+            # inside now - trigger; in the tick: the tick's compute includes the planning)
+            self._latency_trigger = trigger
         else:
             if not self.waiting:
                 self.waiting = True
@@ -441,7 +469,7 @@ class MissionRun:
             return self.safety.check(now, -self.standoff_speed_mm_s, 0.0).zone == "free"
         return True
 
-    def _govern(self, now: float, dt: float) -> tuple[RefState, bool]:
+    def _govern(self, now: float, dt: float, pose) -> tuple[RefState, bool]:
         """The reference at this tick through the speed governor: the reference time runs at
         ``rate`` (0..1), lowered at once by a safety stop, by at most the robot's deceleration in a
         slow-down, raised by at most the mission's acceleration. Returns the (scaled) reference
@@ -456,12 +484,19 @@ class MissionRun:
         stop = False
         target = 1.0
         if self.safety is not None:
-            v = self.safety.check(now, ahead.v, ahead.w)
+            # the braking distance for the speed the robot drives at (the reference's scaled by the
+            # governor) plus what it can gain before the next tick: a robot held by a stop must not
+            # stay held by the braking distance of the cruise speed it does not drive at
+            brake = abs(ahead.v) * self._rate + ref.accel * 2.0 * max(dt, self._tick_dt)
+            v = self.safety.check(now, ahead.v, ahead.w, brake)
             self.safety_verdict = v
             if v.zone == "stop":
                 stop, target = True, 0.0
             elif abs(ahead.v) > v.limit_mm_s:
                 target = v.limit_mm_s / abs(ahead.v)
+            cap = self._near_sensed_cap(now, ahead.v, pose)
+            if not stop and abs(ahead.v) > cap:
+                target = min(target, cap / abs(ahead.v))
         vmax = max(abs(ahead.v), 1.0)
         if stop:
             self._rate = 0.0
@@ -477,17 +512,96 @@ class MissionRun:
             return raw, stop
         return RefState(raw.x, raw.y, raw.theta, raw.v * r, raw.w * r, raw.v_dot * r, raw.s, raw.done), stop
 
+    def _filter_command(self, now: float, vl: float, vr: float, measured, pose) -> tuple[float, float, bool]:
+        """The safety layer on the wheel command itself (after the controller): the translation
+        the controller asks for (which is not the reference's: turning on the spot, the tracking
+        controller still drives forward or back to catch up) and the robot's measured one (the
+        wheels lag the command) are both checked. A stop zone hit returns (vl, vr, True) (the
+        caller stops the robot); in a slowdown zone the translation is capped, the turn rate kept.
+        (mm/s, rad/s)"""
+        sm = self.safety
+        assert sm is not None
+        L = self.robot.wheel_distance_mm
+        v, w = 0.5 * (vl + vr), (vr - vl) / L
+        vm, wm = float(measured[0]), float(measured[1])
+        # the braking distance for the speed the wheels can reach by the next tick or two
+        reach = abs(vm) + 2.0 * self.robot.max_accel_mm_s2 * self._tick_dt
+        verdict = sm.check(now, v, w, reach)
+        # the measured motion too, whatever the command's sign: a robot still rolling toward
+        # something while the command reverses is stopped at once (both wheels brake alike)
+        if abs(vm) >= sm.moving_mm_s and verdict.zone != "stop":
+            other = sm.check(now, vm, wm)
+            if other.limit_mm_s < verdict.limit_mm_s:
+                verdict = other
+        if verdict.zone == "stop":
+            self.safety_verdict = verdict
+            return vl, vr, True
+        if abs(v) < sm.moving_mm_s and v != 0.0 and sm.approaching(now):
+            # turning on the spot with a creep of translation while something closes in: none
+            return vl, vr, True
+        limit = verdict.limit_mm_s
+        cap = self._near_sensed_cap(now, v, pose)
+        if cap < limit:
+            limit = cap
+            from nav.mission.safety import SafetyVerdict as _Verdict
+
+            verdict = _Verdict(cap, "slow", verdict.distance_mm,
+                                     f"a sensed obstacle within {self.near_sensed_mm:.0f} mm ahead")
+        if abs(v) > limit:
+            self.safety_verdict = verdict
+            v = math.copysign(limit, v)
+            vl, vr = unicycle_to_wheels(v, w, L)
+        return vl, vr, False
+
+    def _near_sensed_cap(self, now: float, v: float, pose) -> float:
+        """A speed cap (mm/s) near what perception remembers: within ``near_sensed_mm`` of the rim
+        in the half of the plane the robot translates toward, at most ``near_sensed_speed_mm_s``.
+        The raw sensors have blind spots (between the IR ring's axes, the ultrasonic sensors' 250
+        mm dead zone): slow, the IR ring has time to see a corner before the rim gets there. Only a
+        cap, never a stop (a cluster estimated over the robot does not hold it)."""
+        if self.perception is None or abs(v) < 1e-9 or self.near_sensed_mm <= 0.0:
+            return math.inf
+        x, y, th = pose
+        c, sn = math.cos(th), math.sin(th)
+        sign = 1.0 if v > 0 else -1.0
+        R = self.robot.radius_mm
+        for ob in self.perception.obstacles(now):
+            dx, dy = ob.center[0] - x, ob.center[1] - y
+            d = math.hypot(dx, dy)
+            if d - ob.radius - R < self.near_sensed_mm and sign * (dx * c + dy * sn) > 0.3 * d:
+                return self.near_sensed_speed_mm_s
+        return math.inf
+
+    def _stop_turn(self, dt: float, u_mm_s: float, wheels) -> tuple[float, float]:
+        """The wheel speeds (mm/s) of a stop that ends the translation first: a turn on the spot
+        (-u, u). While the robot still translates (measured ``wheels``), ``u`` is its current turn
+        part, so both wheels brake alike at the full acceleration limit (setting both to zero from
+        a turn, or asking a new turn, brakes one wheel less: the robot goes on translating); once
+        still, ``u`` moves from the last command's toward ``u_mm_s`` by at most the limit."""
+        ml, mr = wheels
+        if abs(0.5 * (ml + mr)) > 5.0:
+            u = 0.5 * (mr - ml)
+        else:
+            pl, pr = self.last.wheels
+            u0 = 0.5 * (pr - pl)
+            du = self.robot.max_accel_mm_s2 * max(dt, 0.0)
+            u = min(max(u_mm_s, u0 - du), u0 + du)
+        return -u, u
+
     # -- one tick ------------------------------------------------------------------------------
     def tick(self, sample: RobotSample, now: float | None = None) -> tuple[float, float]:
         """The wheel speeds (vl, vr) in mm/s for this tick (``now``: default the clock's). May
         set :attr:`outcome` (the wheels are then zero); :meth:`telemetry` describes the tick."""
         now = self.clock.monotonic() if now is None else now
+        wall0 = self.compute_clock()
         if self.t0 is None:
             self.t0 = now
             self._phase_since = now
         t = self.mission_time(now)
         dt = 0.0 if self._last_t is None else max(t - self._last_t, 0.0)
         self._last_t = t
+        if dt > 0.0:
+            self._tick_dt = min(dt, 0.1)
         x, y, th = sample.pose
         self.xy.append((x, y))
         cfg = self.cfg
@@ -504,19 +618,29 @@ class MissionRun:
             self.perception.add_pose(sample.stamp, sample.pose)
             self.perception.update(now)
         held = False
+        spin = False  # a safety stop: no translation, the controller's turn on the spot goes on
         if self.phase == "tracking":
             self._replan_step(now, pose)
-            ref, held = self._govern(now, dt)
+            ref, held = self._govern(now, dt, pose)
             cmd = self.controller.compute_command(pose, sample.velocity, ref)
+            spin = held
         else:
             self._ref_t += dt
             ref, cmd = step(self.controller, self.reference, self._ref_t, pose, sample.velocity)
         vl, vr = cmd.vl, cmd.vr
+        if self.phase == "tracking" and not (self.waiting or held) and self.safety is not None:
+            vl, vr, spin = self._filter_command(now, vl, vr, sample.velocity, pose)
+            if spin and abs(ref.v) >= self.safety.moving_mm_s:
+                self._rate = 0.0  # a reference that translates waits for the robot
+                held = True
         gc = self.goal_checker
         blocked = self.phase == "tracking" and (self.waiting or held)
         self.backing = False
+        if spin or blocked:
+            # a disk turning on the spot moves no rim point toward anything: the stop keeps the
+            # controller's turn (none while waiting), both wheels changing alike
+            vl, vr = self._stop_turn(dt, 0.5 * (vr - vl) if spin else 0.0, wheels)
         if blocked:
-            vl = vr = 0.0
             if self.waiting and self._too_close(now, pose):
                 vl = vr = -self.standoff_speed_mm_s
                 self.backing = True
@@ -562,6 +686,13 @@ class MissionRun:
                 self._end("succeeded", None, None, now)
         self.last = TickSample(pose, (ref.x, ref.y, ref.theta), (cmd.xe, cmd.ye, cmd.thetae), (cmd.s1, cmd.s2),
                                (vl, vr), ref, cmd, sample, now)
+        if self._latency_trigger is not None:
+            # replan latency: the triggering reading's age when this tick started (the run's clock)
+            # plus this tick's compute up to the command on the new path (``compute_clock``:
+            # perception, the conflict check, the planning, the controller)
+            self.replan_latencies_ms.append(max(now - self._latency_trigger, 0.0) * 1e3
+                                            + (self.compute_clock() - wall0) * 1e3)
+            self._latency_trigger = None
         return vl, vr
 
     def telemetry(self) -> dict:

@@ -90,8 +90,10 @@ def test_off_the_tick_the_old_reference_goes_on_then_the_new_one_is_taken():
     _drive(run, clock, 1)
     assert run.replans == 1 and run.reference is not old and len(run.new_paths) == 1
     assert run.new_paths[0]["source"] == "replan"
-    # the latency: the triggering sample to the first command on the new path, this tick
-    assert abs(run.replan_latency_ms()["max"] - (taken - trigger) * 1e3) < 1e-6
+    # the latency: the triggering sample to the first command on the new path, this tick (the
+    # run's clock from the sample to the tick, plus the compute of this tick up to the command)
+    extra = run.replan_latency_ms()["max"] - (taken - trigger) * 1e3
+    assert 0.0 <= extra < 500.0, extra
     # the new reference starts where the robot was at the submission; it is entered 5 ticks in,
     # where the robot has got to (no step back of the reference, no jump of the command)
     ref_x = run.last.ref[0]
@@ -206,8 +208,9 @@ def test_a_path_planned_off_the_tick_that_the_robot_has_left_is_planned_again():
     now = clock.monotonic()
     run.tick(RobotSample((st.x + 40.0, st.y + 60.0, st.theta), (st.v, st.w), now), now)
     assert run.replans == 1
-    # the latency still counts from the first triggering sample
-    assert abs(run.replan_latency_ms()["max"] - (now - trigger) * 1e3) < 1e-6
+    # the latency still counts from the first triggering sample (plus this tick's compute)
+    extra = run.replan_latency_ms()["max"] - (now - trigger) * 1e3
+    assert 0.0 <= extra < 500.0, extra
 
 
 def test_the_worker_process_goes_when_the_service_is_killed_outright():

@@ -27,8 +27,17 @@ run: $(STAMP)
 agent:
 	$(MAKE) -C agent all asan
 
+# two passes, one exit status: every test not marked serial on TEST_WORKERS pytest-xdist workers
+# (one worker per test module), then the serial ones (real-time windows) alone
+TEST_WORKERS ?= 3
 test: $(STAMP) agent
-	$(BIN)/python -m pytest -q
+	@a=0; b=0; \
+	echo "== make test, pass 1 of 2: tests not marked serial, on $(TEST_WORKERS) pytest-xdist workers"; \
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not serial" || a=$$?; \
+	echo "== make test, pass 2 of 2: the tests marked serial (real-time windows), alone"; \
+	$(BIN)/python -m pytest -q -m serial || b=$$?; \
+	echo "make test: parallel pass exit $$a, serial pass exit $$b"; \
+	[ $$a -eq 0 ] && [ $$b -eq 0 ]
 
 bench: $(STAMP) agent
 	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'

@@ -11,6 +11,17 @@
   browser is a failure, not a skip).
 
 Every process a fixture starts is stopped when the fixture ends, whatever happened.
+
+How the suite runs (``make test``, README "Testing"): a parallel pass under pytest-xdist
+(``-n N --dist loadgroup -m "not serial"``), then a serial pass (``-m serial``) of the tests
+marked ``@pytest.mark.serial``: the ones that assert real-time windows (control-loop periods,
+overruns, stop latencies, deadman windows, publish rates, the soak), which must not share the
+CPU with other tests. Under xdist every test is put in the group of its module (one worker
+runs a whole module, so a module-scoped ``stack`` starts once), except the modules in
+``_SHARED_GROUPS`` that share a session fixture with side effects on the tree (the agent's
+build). Serial tests selected together with ``-n`` are not run there (a line in the summary says
+so): they run in the serial pass. Ports come from :func:`tests.support.ports.free_port`
+(distinct across the workers); temporary directories are per test (``tmp_path``).
 """
 
 from __future__ import annotations
@@ -25,6 +36,41 @@ from tests.support.stack import START, make_app_client, sim_and_service, wait_co
 CHROMIUM = os.environ.get("KHEPERA_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+#: modules that must run on one xdist worker: test_real_robot uses test_agent's session fixture
+#: ``agent_bin`` (``make -B -C agent asan``: two workers building at once would overwrite the
+#: binary the other one runs)
+_SHARED_GROUPS = {"test_real_robot": "test_agent"}
+
+
+def _in_xdist(config) -> bool:
+    return hasattr(config, "workerinput") or bool(getattr(config.option, "numprocesses", None))
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook, which reads the xdist_group marks
+def pytest_collection_modifyitems(config, items):
+    if not _in_xdist(config):
+        return
+    kept, serial = [], []
+    for item in items:
+        (serial if item.get_closest_marker("serial") else kept).append(item)
+    if serial:
+        config.hook.pytest_deselected(items=serial)
+        items[:] = kept
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            module = item.module.__name__.rsplit(".", 1)[-1] if item.module else item.nodeid.split("::")[0]
+            item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(module, module)))
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    if _in_xdist(config) and not hasattr(config, "workerinput"):
+        marked = config.getoption("markexpr", "") or ""
+        if "serial" not in marked:
+            terminalreporter.write_line(
+                "note: tests marked serial do not run under -n (they assert real-time windows); "
+                "run them alone with `pytest -m serial` (make test runs both passes)", yellow=True)
 
 
 @pytest.fixture

@@ -285,6 +285,7 @@ def wait_wheels_zero(agent: Agent, timeout: float) -> float:
         time.sleep(0.002)
 
 
+@pytest.mark.serial
 def test_deadman_when_the_controller_is_sigkilled(agent_bin, tmp_path):
     """A controller process driving at 50 Hz is SIGKILLed: the kernel closes its connection and
     the agent stops the wheels at once (rule 2); another connection sees zero speeds."""
@@ -312,6 +313,7 @@ def test_deadman_when_the_controller_is_sigkilled(agent_bin, tmp_path):
         assert agent.logged("gone")
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("transport", ["tcp", "serial"])
 def test_deadman_on_a_silent_link(agent_bin, tmp_path, transport):
     """The owner stops sending but keeps the link open: the wheels stop 250 ms after its last
@@ -337,6 +339,7 @@ def test_deadman_on_a_silent_link(agent_bin, tmp_path, transport):
         assert agent.logged("deadman")
 
 
+@pytest.mark.serial
 def test_reads_from_another_connection_do_not_keep_the_wheels_alive(agent_bin, tmp_path):
     """The deadman watches the OWNER: a reader polling at 50 Hz does not keep a silent owner's
     wheels turning."""
@@ -356,6 +359,7 @@ def test_reads_from_another_connection_do_not_keep_the_wheels_alive(agent_bin, t
             reader.close()
 
 
+@pytest.mark.serial
 def test_deadman_time_is_configurable(agent_bin, tmp_path):
     with run_agent(agent_bin, tmp_path, "--deadman-ms", "100") as agent:
         c = agent.tcp()
@@ -526,6 +530,7 @@ def test_sensors_follow_the_world_file(agent_bin, tmp_path):
             c.close()
 
 
+@pytest.mark.serial
 def test_streaming_mode(agent_bin, tmp_path):
     """W,1: odometry at 100 Hz, IR at 50 Hz, ultrasonic at 10 Hz as `@` lines, interleaved with
     replies that still come one per command; W,0 stops them."""
@@ -605,6 +610,7 @@ def test_bad_options_are_refused(agent_bin):
         assert "khepera-agent:" in res.stderr and "Sanitizer" not in res.stderr
 
 
+@pytest.mark.serial
 def test_serial_hangup_stops_the_wheels(agent_bin, tmp_path):
     """The serial controller's end goes away (the pty master closes): rule 2, the wheels stop
     at once and control is free."""

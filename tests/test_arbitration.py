@@ -128,6 +128,7 @@ def test_an_explicit_takeover_raises_command_refused_and_uncommanded_motion(tmp_
         assert not _alarm(st.client, "uncommanded_motion")["active"]
 
 
+@pytest.mark.serial
 def test_the_deadman_fires_when_the_service_dies_although_a_foreign_publisher_keeps_sending(tmp_path):
     """Mission at 400 mm/s, a foreign program publishing 150 mm/s all along (refused); SIGKILL
     of the service: its commands stop, the foreign ones do not feed the deadman, so the robot

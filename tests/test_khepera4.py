@@ -85,6 +85,7 @@ def _wait_stopped(backend: Khepera4Backend, timeout: float = 3.0):
 
 
 # -- closing (the threaded path, real time) ------------------------------------------------
+@pytest.mark.serial
 def test_close_stops_the_wheels(agent, make_backend):
     b = make_backend(_tcp(agent))
     b.connect()
@@ -101,6 +102,7 @@ def test_close_stops_the_wheels(agent, make_backend):
 
 
 # -- failures: unreachable, dropped, silent, garbled -----------------------------------------
+@pytest.mark.serial
 def test_connect_refused_raises_promptly(make_backend):
     port = free_port()
     b = make_backend(f"tcp://127.0.0.1:{port}", timeout_s=0.3)
@@ -114,6 +116,7 @@ def test_connect_refused_raises_promptly(make_backend):
         b.write(WheelCommand(0.0, 0.0))
 
 
+@pytest.mark.serial
 def test_connect_to_a_mute_server_raises_within_the_timeout(make_backend):
     with socket.socket() as srv:  # accepts (backlog) but never answers
         srv.bind(("127.0.0.1", 0))
@@ -125,6 +128,7 @@ def test_connect_to_a_mute_server_raises_within_the_timeout(make_backend):
         assert time.monotonic() - t0 < 0.6
 
 
+@pytest.mark.serial
 def test_dropped_connection_detected_not_hung_and_reconnected(agent, make_backend):
     b = make_backend(_tcp(agent), backoff_initial_s=0.05, backoff_max_s=0.2)
     b.connect()
@@ -160,6 +164,7 @@ def test_dropped_connection_detected_not_hung_and_reconnected(agent, make_backen
     assert wait_for(lambda: agent.units == (295, 295), 1.0)
 
 
+@pytest.mark.serial
 def test_silent_agent_times_out_and_recovers(agent, make_backend):
     b = make_backend(_tcp(agent), timeout_s=0.15, backoff_initial_s=0.05, backoff_max_s=0.2)
     b.connect()
@@ -190,6 +195,7 @@ def test_serial_over_pty(make_backend):
         assert a.units == (0, 0)
 
 
+@pytest.mark.serial
 def test_loop_url_echoes_and_is_no_agent(make_backend):
     t = SerialTransport("loop://", timeout_s=0.1)
     with t:
@@ -203,6 +209,7 @@ def test_loop_url_echoes_and_is_no_agent(make_backend):
     assert time.monotonic() - t0 < 0.3
 
 
+@pytest.mark.serial
 def test_transport_urls_and_timeouts():
     assert isinstance(transport_from_url("tcp://10.0.0.5:1234"), TcpTransport)
     assert transport_from_url("tcp://robot").describe() == "tcp://robot:50007"
@@ -333,6 +340,7 @@ def test_protocol_server_commands(sim_server):
         c.close()
 
 
+@pytest.mark.serial
 def test_protocol_server_deadman_stops_within_300ms(sim_server):
     sim, server = sim_server
     c = _Line(server.port)
@@ -446,6 +454,7 @@ def test_drive_one_metre_against_sim_robot_process(sim_process, make_backend):
     assert proc.poll() is None
 
 
+@pytest.mark.serial
 @pytest.mark.integration
 def test_deadman_and_disconnect_against_sim_robot_process(sim_process):
     proc, session, prefix, pport = sim_process

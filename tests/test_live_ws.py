@@ -42,6 +42,7 @@ def frames_for(ws, seconds: float) -> list[tuple[float, dict]]:
             out.append((time.monotonic(), m))
 
 
+@pytest.mark.serial
 def test_frames_arrive_at_20_hz_and_carry_the_pose(stack):
     stack.set_sim_pose(START)
     with connect(ws_url(stack), open_timeout=5) as ws:
@@ -72,6 +73,7 @@ def test_frames_arrive_at_20_hz_and_carry_the_pose(stack):
     assert last["pose"]["x"] == pytest.approx(odom["x"], abs=1) and last["pose"]["y"] == pytest.approx(odom["y"], abs=1)
 
 
+@pytest.mark.serial
 def test_a_mission_over_the_live_feed(stack):
     stack.set_sim_pose(START)
     sc = scenario("table-1")
@@ -117,6 +119,7 @@ def test_a_mission_over_the_live_feed(stack):
     assert 12 <= rate <= 25, rate
 
 
+@pytest.mark.serial
 def test_several_clients_each_get_the_full_rate(stack):
     counts: dict[int, int] = {}
 

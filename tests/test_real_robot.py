@@ -92,6 +92,7 @@ def test_service_drives_table1_through_the_real_agent(agent_bin, tmp_path):  # n
               f"{doc['result']['final_error_mm']:.2f} mm (odometry), {miss:.2f} mm (board truth)")
 
 
+@pytest.mark.serial
 def test_the_agent_stops_the_wheels_when_the_service_is_killed(agent_bin, tmp_path):  # noqa: F811
     with _agent_at_start(agent_bin, tmp_path) as agent:
         with start_service(str(tmp_path / "k.db"), _alone(), [*_prefix(), "--hal", "khepera4", "--robot-url",

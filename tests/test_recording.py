@@ -132,6 +132,7 @@ def test_recording_has_every_channel_with_its_schema(recorded):
     assert (recorded["rec_dir"] / f"{recorded['mid']}.mcap").read_bytes() == recorded["file"].read_bytes()
 
 
+@pytest.mark.serial
 def test_message_counts_match_the_mission_rates(recorded):
     rec = read_mcap(recorded["file"])
     odom = rec.json("/odom")
@@ -281,6 +282,7 @@ def test_ros2_bag_export_converts_to_metres_and_seconds(recorded):
         assert {c.topic: c.msgcount for c in reader.connections}["/odom"] == len(odom)
 
 
+@pytest.mark.serial
 def test_live_foxglove_websocket_streams_odometry_at_its_rate(recorded):
     import websockets
 

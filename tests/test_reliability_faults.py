@@ -52,7 +52,7 @@ from tests.support.stack import (
     wait_terminal,
 )
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(90), pytest.mark.serial]
 
 SPEED = 400.0
 STILL = 1.0  # mm/s: "wheels ~0"

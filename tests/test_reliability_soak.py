@@ -23,7 +23,7 @@ from tests.support.stack import (
     wait_terminal,
 )
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(150), pytest.mark.serial]
 
 CLIENTS = 50
 DURATION_S = 20.0

@@ -15,7 +15,7 @@ import pytest
 
 from tests.support.stack import START, first_still_after, wait_terminal
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120), pytest.mark.serial]
 
 OPEN_MAP = {"name": "open", "obstacles": [{"id": "far", "kind": "circle", "center": [-3000, -3000], "radius": 100}]}
 GOAL = {"x": 4200, "y": 4000}  # ~5.6 m straight ahead of the start pose

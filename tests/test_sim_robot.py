@@ -381,6 +381,7 @@ def test_opposite_wheels_turn_at_one_rad_per_s(link):
     link.wait_stopped()
 
 
+@pytest.mark.serial
 @pytest.mark.integration
 def test_deadman_stops_within_300_ms_of_last_command(link):
     link.reset()
@@ -426,6 +427,7 @@ def test_malformed_commands_are_ignored(link):
     link.reset()
 
 
+@pytest.mark.serial
 @pytest.mark.integration
 @pytest.mark.parametrize("rate", [50, 200])
 def test_odometry_rate_and_increasing_seq(rate):

@@ -11,7 +11,8 @@ run``). Every process started here is terminated when the ``with`` block ends, w
 inside (SIGTERM, then SIGKILL after ``term_timeout``). Its stdout/stderr are drained in the
 background into ``proc.stdout_lines`` / ``proc.stderr_lines`` (lists of str), so a chatty
 process never blocks on a full pipe; ``proc.ready_match`` is the ``re.Match`` of the ready
-line.
+line. ``free_port`` is :func:`tests.support.ports.free_port`: ports distinct across the
+parallel test processes.
 """
 
 from __future__ import annotations
@@ -26,12 +27,12 @@ from service.launch import (
     ROOT,
     SIM_READY,
     ProcessFailed,
-    free_port,
     managed_process,
     sim_robot_cmd,
     stop_process,
 )
 from service.launch import child_env as python_env
+from tests.support.ports import free_port  # distinct across parallel test processes (see its docstring)
 
 __all__ = [
     "ROOT",

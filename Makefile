@@ -28,14 +28,16 @@ agent:
 	$(MAKE) -C agent all asan
 
 # two passes, one exit status: every test not marked serial on TEST_WORKERS pytest-xdist workers
-# (one worker per test module), then the serial ones (real-time windows) alone
+# (one worker per test module), then the serial ones (real-time windows) alone; extra pytest
+# options in PYTEST_ARGS (e.g. make test PYTEST_ARGS=--durations=20)
 TEST_WORKERS ?= 3
+PYTEST_ARGS ?=
 test: $(STAMP) agent
 	@a=0; b=0; \
 	echo "== make test, pass 1 of 2: tests not marked serial, on $(TEST_WORKERS) pytest-xdist workers"; \
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not serial" || a=$$?; \
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not serial" $(PYTEST_ARGS) || a=$$?; \
 	echo "== make test, pass 2 of 2: the tests marked serial (real-time windows), alone"; \
-	$(BIN)/python -m pytest -q -m serial || b=$$?; \
+	$(BIN)/python -m pytest -q -m serial $(PYTEST_ARGS) || b=$$?; \
 	echo "make test: parallel pass exit $$a, serial pass exit $$b"; \
 	[ $$a -eq 0 ] && [ $$b -eq 0 ]
 

@@ -27,7 +27,7 @@ from nav.tracking.reference import plan_backing_out
 from nav.tracking.simulate import simulate
 from tests.support.stack import PAPER, START, sim_and_service, wait_terminal
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(150), pytest.mark.serial]
 
 SPEED_MM_S = 800.0
 ACCEL_MM_S2 = 1000.0

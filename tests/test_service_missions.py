@@ -17,6 +17,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 SPEED = 500.0
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("name, goal", [("table-1", (3000, 3000)), ("table-4", (7500, 7500)),
                                         ("table-5", (7500, 7500))])
 def test_paper_mission_succeeds_without_collision(stack, name, goal):

@@ -213,6 +213,7 @@ s.close()
 """
 
 
+@pytest.mark.serial  # a load generator (~200 000 samples/s): it would starve the other workers' missions
 def test_a_flood_of_malformed_odometry_costs_drops_not_the_mission(tmp_path):
     with sim_and_service(tmp_path, observe=("sim",)) as st:
         st.set_sim_pose(START)

@@ -31,7 +31,7 @@ from tests.support.stack import (
     wait_terminal,
 )
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(150), pytest.mark.serial]  # a load generator
 
 MAX_EXAMPLES = 50
 SEED = 5

@@ -95,6 +95,7 @@ def _run_mission(stack, body: dict, timeout: float = 90.0) -> tuple[dict, list[d
     return doc, odom.docs(since=t0)
 
 
+@pytest.mark.serial  # a real-time mission along an obstacle: failed (starved) alongside other workers
 def test_a_start_touching_an_obstacle_backs_out_and_never_touches(stack):
     world_doc = touching_map(60)
     # the preview (POST /plan) plans as the mission will: from the end of the back-out move

@@ -44,7 +44,8 @@ from sim_robot.offline import OfflineConfig, run_offline
 from sim_robot.world import World
 from tests.support.stack import sim_and_service, wait_terminal
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+# serial: a real-time mission compared with offline runs; starved under xdist it ends robot_lost
+pytestmark = [pytest.mark.integration, pytest.mark.serial, pytest.mark.timeout(240)]
 
 WORLDS = Path(__file__).resolve().parents[1] / "sim_robot" / "worlds"
 SEED = 3

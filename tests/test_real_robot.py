@@ -64,6 +64,7 @@ def _mission(client, speed=500.0):
     return r.json()["id"]
 
 
+@pytest.mark.serial  # it times the wheels stopping after the service is SIGKILLed (within 300 ms)
 @pytest.mark.parametrize("revision", [2, 1])
 def test_service_drives_table1_through_the_real_agent(agent_bin, tmp_path, revision):  # noqa: F811
     """The same ``tcp://`` URL for both: the backend tells the revisions apart by the hello."""

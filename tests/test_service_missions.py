@@ -17,8 +17,9 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 SPEED = 500.0
 
 
-@pytest.mark.parametrize("name, goal", [("table-1", (3000, 3000)), ("table-4", (7500, 7500)),
-                                        ("table-5", (7500, 7500))])
+@pytest.mark.serial
+# (Table 4 to (7500, 7500) is driven through the service by test_pipeline_agreement and the soak)
+@pytest.mark.parametrize("name, goal", [("table-1", (3000, 3000)), ("table-5", (7500, 7500))])
 def test_paper_mission_succeeds_without_collision(stack, name, goal):
     sc = scenario(name)
     world = Map.from_dict(sc["map"])

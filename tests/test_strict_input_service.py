@@ -95,6 +95,7 @@ def _run_mission(stack, body: dict, timeout: float = 90.0) -> tuple[dict, list[d
     return doc, odom.docs(since=t0)
 
 
+@pytest.mark.serial  # a real-time mission along an obstacle: failed (starved) alongside other workers
 def test_a_start_touching_an_obstacle_backs_out_and_never_touches(stack):
     world_doc = touching_map(60)
     # the preview (POST /plan) plans as the mission will: from the end of the back-out move
@@ -110,6 +111,7 @@ def test_a_start_touching_an_obstacle_backs_out_and_never_touches(stack):
     assert path["back_out"]["from"] == pytest.approx([START[0], START[1]], abs=1.0)
 
 
+@pytest.mark.serial  # a real-time mission: starved under xdist it ends robot_lost, not contact
 def test_a_mission_that_touched_an_obstacle_is_not_a_success(stack):
     # margin 0: the start (0.05 mm from the obstacle) keeps the margin, so no back-out; the
     # path hugs the obstacle and the driven disk overlaps it

@@ -112,7 +112,7 @@ def _ob(center, radius=100.0, velocity=None, t=0.0):
 
 
 def test_replan_trigger_static_and_predicted_mover():
-    rp = Replanner(Map.build([], Bounds(-1000, -1500, 4000, 1500)), (3000.0, 0.0), margin_mm=20.0, horizon_s=3.0)
+    rp = Replanner(Map.build([], Bounds(-1000, -1500, 4000, 1500)), (3000.0, 0.0), margin_mm=20.0, horizon_s=3.0, budget_s=1.0)
     ref = _line_ref()
     pose = (0.0, 0.0, 0.0)
     assert rp.conflicts(ref, 0.0, pose, [_ob((1500.0, 150.0))])  # 150 - 100 - 70 < 20
@@ -196,7 +196,7 @@ def test_no_path_waits_then_fails_blocked_naming_the_obstacle():
     known = Map.build([], Bounds(-500, -250, 3500, 250))
     ref = _line_ref(2000.0)
     per = Perception(known, static_timeout_s=100.0)
-    rp = Replanner(known, (2000.0, 0.0), margin_mm=10.0)
+    rp = Replanner(known, (2000.0, 0.0), margin_mm=10.0, budget_s=1.0)
     run = MissionRun("m", ref, mission_controller("smc", 200.0), (2000.0, 0.0), goal_checker=GoalChecker(),
                      world=known, clock=clock, perception=per, replanner=rp, block_timeout_s=2.0)
     pose = (0.0, 0.0, 0.0)
@@ -382,7 +382,7 @@ def test_replan_latency_runs_from_the_triggering_readings_stamp_and_decisions_ne
     known = Map.build([], Bounds(-500, -1500, 3500, 1500))
     ref = _line_ref(3000.0)
     per = Perception(known)
-    rp = Replanner(known, (3000.0, 0.0), margin_mm=10.0)
+    rp = Replanner(known, (3000.0, 0.0), margin_mm=10.0, budget_s=1.0)
     run = MissionRun("m", ref, mission_controller("smc", 200.0), (3000.0, 0.0), world=known, clock=clock,
                      perception=per, replanner=rp)
     pose = (0.0, 0.0, 0.0)

@@ -44,7 +44,8 @@ def _run(executor=None):
     clock = ManualClock()
     ref = Reference([Line((0.0, 0.0), (3000.0, 0.0))], cruise_speed_mm_s=200.0, start_point=(0.0, 0.0), heading=0.0)
     per = Perception(KNOWN, static_timeout_s=100.0)
-    rp = Replanner(KNOWN, GOAL, margin_mm=20.0)
+    # a generous planning budget: under load the 12 ms default can run out (then: no path, waiting)
+    rp = Replanner(KNOWN, GOAL, margin_mm=20.0, budget_s=2.0)
     run = MissionRun("m", ref, mission_controller("smc", 200.0), GOAL, goal_checker=GoalChecker(), world=KNOWN,
                      clock=clock, perception=per, replanner=rp, replan_executor=executor)
     return run, clock

@@ -236,31 +236,20 @@ class Reference:
         dwell = np.zeros(len(ds), dtype=bool)
         dwell_turn = np.zeros(len(ds))
         if any(corner_turn):
-            new_s, new_v, new_dt, new_acc, new_piece, new_dwell, new_turn = [s[0]], [v[0]], [], [], [], [], []
             corner_at = {int(starts[k - 1]): corner_turn[k] for k in range(1, n_pieces) if corner_turn[k] != 0.0}
             if corner_turn[0] != 0.0:
                 corner_at[0] = corner_turn[0]
-            for i in range(len(ds)):
-                if i in corner_at:
-                    turn = corner_at[i]
-                    new_s.append(s[i])
-                    new_v.append(0.0)
-                    new_dt.append(abs(turn) / self.turn_rate)
-                    new_acc.append(0.0)
-                    new_piece.append(piece_of[i])
-                    new_dwell.append(True)
-                    new_turn.append(turn)
-                new_s.append(s[i + 1])
-                new_v.append(v[i + 1])
-                new_dt.append(dt[i])
-                new_acc.append(acc[i])
-                new_piece.append(piece_of[i])
-                new_dwell.append(False)
-                new_turn.append(0.0)
-            s, v = np.array(new_s), np.array(new_v)
-            dt, acc = np.array(new_dt), np.array(new_acc)
-            piece_of = np.array(new_piece, dtype=int)
-            dwell, dwell_turn = np.array(new_dwell, dtype=bool), np.array(new_turn)
+            # a dwell node (s fixed, v = 0) before interval i for each corner at i (numpy inserts:
+            # the same arrays as the node-by-node loop, without the Python loop over ~L/2 nodes)
+            at = np.array(sorted(corner_at), dtype=np.intp)
+            turns = np.array([corner_at[int(i)] for i in at], dtype=float)
+            s = np.concatenate([s[:1], np.insert(s[1:], at, s[at])])
+            v = np.concatenate([v[:1], np.insert(v[1:], at, 0.0)])
+            dt = np.insert(dt, at, np.abs(turns) / self.turn_rate)
+            acc = np.insert(acc, at, 0.0)
+            piece_of = np.insert(piece_of, at, piece_of[at]).astype(int)
+            dwell = np.insert(dwell, at, True)
+            dwell_turn = np.insert(dwell_turn, at, turns)
         self._s = s
         self._v = v
         self._t = np.concatenate([[0.0], np.cumsum(dt)])

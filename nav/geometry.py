@@ -150,9 +150,32 @@ def group_hull(obstacles, sagitta_mm: float, max_vertices_per_circle: int = 256)
     return convex_hull_ccw(np.vstack(pts))
 
 
+def _drop_inner(pts: np.ndarray) -> np.ndarray:
+    """``pts`` without the points strictly inside the polygon of its extreme points in x, y,
+    x + y and x - y (Akl-Toussaint): they can be no hull vertex, so the hull is the same; the
+    monotone chain then loops over far fewer points (a group of overlapping circles)."""
+    x, y = pts[:, 0], pts[:, 1]
+    keys = (x, x + y, y, y - x, -x, -x - y, -y, x - y)  # counter-clockwise directions
+    poly = [pts[int(np.argmax(k))] for k in keys]
+    poly = [q for i, q in enumerate(poly) if i == 0 or not np.array_equal(q, poly[i - 1])]
+    if len(poly) > 1 and np.array_equal(poly[0], poly[-1]):
+        poly.pop()
+    if len(poly) < 3:
+        return pts
+    inside = np.ones(len(pts), dtype=bool)
+    for i in range(len(poly)):
+        a, b = poly[i], poly[(i + 1) % len(poly)]
+        # strictly left of every edge of the (counter-clockwise, convex) extreme polygon
+        inside &= (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0]) > 1e-9
+    return pts[~inside]
+
+
 def convex_hull_ccw(points: np.ndarray) -> np.ndarray:
     """Andrew's monotone chain: hull vertices in counter-clockwise order, no collinear ones."""
-    pts = np.unique(np.round(points, 9), axis=0)
+    pts = np.round(points, 9)
+    if len(pts) > 16:
+        pts = _drop_inner(pts)
+    pts = np.unique(pts, axis=0)
     if len(pts) <= 2:
         return pts
 

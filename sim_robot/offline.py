@@ -90,6 +90,12 @@ class OfflineConfig:
     #: own; on the shared machine wall time also counts the other processes' time slices) or wall
     #: time (False)
     latency_cpu_time: bool = True
+    #: Python's garbage collection as the service's control loop does it (``loop_gc``, the
+    #: default there): the automatic collection off during the run, the young generation
+    #: collected after every control tick and the middle one every 10 ticks, outside the tick's
+    #: measured compute (True); or automatic (False: a collection of the old generation, tens of
+    #: milliseconds, then lands inside whichever tick allocates past the threshold)
+    manage_gc: bool = True
 
 
 @dataclass
@@ -510,7 +516,26 @@ def run_offline(world: World, start: Sequence[float], goal: Sequence[float], dri
                 goal_theta: float | None = None, record: bool = True) -> OfflineResult:
     """Run ``driver`` from ``start`` (x, y mm, theta rad) to ``goal`` (x, y mm) in ``world`` (the
     truth), the robot knowing ``known_map`` (default: :func:`known_nothing`). Deterministic for
-    the same arguments (``cfg.seed`` seeds the simulator's sensor noise and wheel slip)."""
+    the same arguments (``cfg.seed`` seeds the simulator's sensor noise and wheel slip).
+    ``cfg.manage_gc``: the garbage collection as the service's control loop does it (automatic
+    collection off for the run, restored after)."""
+    import gc
+
+    was_enabled = gc.isenabled()
+    if cfg.manage_gc:
+        gc.disable()
+    try:
+        return _run_offline(world, start, goal, driver, known_map, cfg, goal_theta, record)
+    finally:
+        if cfg.manage_gc and was_enabled:
+            gc.enable()
+
+
+def _run_offline(world: World, start: Sequence[float], goal: Sequence[float], driver: "Driver | str",
+                 known_map: Map | None, cfg: OfflineConfig, goal_theta: float | None,
+                 record: bool) -> OfflineResult:
+    import gc
+
     drv = make_driver(driver) if isinstance(driver, str) else driver
     known = known_map if known_map is not None else known_nothing(world)
     start = tuple(float(v) for v in start)
@@ -569,6 +594,8 @@ def run_offline(world: World, start: Sequence[float], goal: Sequence[float], dri
             drv.end("failed", "internal_error", f"the driver commanded non-finite wheel speeds ({vl!r}, {vr!r})", now)
             vl = vr = 0.0
         sim.set_command(vl, vr, now=now)
+        if cfg.manage_gc:  # in the tick's slack, as the service's control loop (loop_gc)
+            gc.collect(1 if k % 10 == 9 else 0)
         if record and k % k_track == 0:
             for o in drv.sensed_obstacles():
                 seen[str(o.get("id"))] = o

@@ -71,7 +71,11 @@ class Replanner:
     at the times the robot may be there (see :meth:`conflicts`); ``inside_tolerance_mm``: with
     the robot already within the margin of an obstacle, a path only conflicts with it where it
     goes this much deeper; ``stuck_replan_s``: a robot held this long by the safety layer on a
-    path without conflict plans again from where it stands (every ``wait_period_s``)."""
+    path without conflict plans again from where it stands (every ``wait_period_s``);
+    ``window_factor``/``window_slack_mm``/``window_pad_mm``: the replanning plans first around the
+    sensed circles within an ellipse about the robot and the goal only, and around all of them
+    when the path found is longer than the ellipse's bound (see :meth:`_window`; None: always
+    around all)."""
 
     def __init__(
         self,
@@ -98,6 +102,9 @@ class Replanner:
         time_slack_s: float = 1.0,
         inside_tolerance_mm: float = 30.0,
         stuck_replan_s: float = 1.0,
+        window_factor: float | None = 1.5,
+        window_slack_mm: float = 1000.0,
+        window_pad_mm: float = 5.0,
     ) -> None:
         if not (budget_s > 0 and horizon_s >= 0 and sweep_step_s > 0 and check_step_mm > 0):
             raise ValueError("Replanner: budget_s, sweep_step_s, check_step_mm must be > 0 and horizon_s >= 0")
@@ -124,6 +131,14 @@ class Replanner:
         self.time_slack_s = float(time_slack_s)
         self.inside_tolerance_mm = float(inside_tolerance_mm)
         self.stuck_replan_s = float(stuck_replan_s)
+        if window_factor is not None and not (window_factor >= 1.0 and window_slack_mm >= 0.0 and window_pad_mm >= 0.0):
+            raise ValueError("Replanner: window_factor must be >= 1, window_slack_mm and window_pad_mm >= 0")
+        self.window_factor = None if window_factor is None else float(window_factor)
+        self.window_slack_mm = float(window_slack_mm)
+        self.window_pad_mm = float(window_pad_mm)
+        #: replannings planned within the window first, and those of them planned again around all
+        self.windowed = 0
+        self.window_misses = 0
         # the planners are imported on first use: import them now, not in the first replanning
         import nav.planners.free_segments  # noqa: F401
         import nav.planners.optimal  # noqa: F401
@@ -251,6 +266,35 @@ class Replanner:
                     out.append(CircleObstacle(ob.id if n == 0 else f"{ob.id}@{k}", c, r))
         return out
 
+    def _window(self, circles: list[CircleObstacle], start: tuple[float, float]):
+        """``(kept circles, bound mm)`` when some of ``circles`` lie outside the window (else None).
+
+        The window is the ellipse of the points ``p`` with |p - start| + |p - goal| at most the
+        bound (``window_factor`` times the straight distance plus ``window_slack_mm``): a path from
+        ``start`` to the goal no longer than the bound lies inside it. A circle is left out when
+        every point within its radius + the robot's radius + the margin + ``window_pad_mm`` lies
+        outside (its centre's sum less twice that reach is beyond the bound): such a path then
+        keeps the margin from it."""
+        if self.window_factor is None or not circles:
+            return None
+        gx, gy = self.goal
+        sx, sy = start
+        bound = self.window_factor * math.hypot(gx - sx, gy - sy) + self.window_slack_mm
+        reach = self.robot.radius_mm + self.margin_mm + self.window_pad_mm
+        kept = [c for c in circles
+                if math.hypot(c.center[0] - sx, c.center[1] - sy) + math.hypot(c.center[0] - gx, c.center[1] - gy)
+                - 2.0 * (c.radius + reach) <= bound]
+        if len(kept) == len(circles):
+            return None
+        return kept, bound
+
+    def _plan(self, circles: Sequence[CircleObstacle], start: tuple[float, float], budget: Budget):
+        base = self.world
+        obstacles = (*(base.obstacles if base is not None else ()), *circles)
+        world = Map.build(obstacles, base.bounds if base is not None else None,
+                          name=(base.name if base is not None else "map") + "+sensed")
+        return plan_backing_out(world, start, self.goal, self.planner, self.robot, self.margin_mm, budget=budget)
+
     def replan(self, pose, sensed: Sequence[SensedObstacle], start_speed_mm_s: float = 0.0) -> Replan:
         """Plan from ``pose`` (x, y mm, theta rad) to the goal around the map and ``sensed``."""
         t0 = time.perf_counter()
@@ -258,12 +302,22 @@ class Replanner:
         near = [ob for ob in sensed if math.hypot(ob.center[0] - start[0], ob.center[1] - start[1]) - ob.radius
                 <= self.plan_radius_mm + (0.0 if ob.velocity is None else math.hypot(*ob.velocity) * self.horizon_s)]
         circles = self.circles(near, start)
-        base = self.world
-        obstacles = (*(base.obstacles if base is not None else ()), *circles)
-        world = Map.build(obstacles, base.bounds if base is not None else None,
-                          name=(base.name if base is not None else "map") + "+sensed")
-        move, res, doc = plan_backing_out(world, start, self.goal, self.planner, self.robot, self.margin_mm,
-                                          budget=Budget(self.budget_s))
+        budget = Budget(self.budget_s)
+        move, res, doc = None, None, None
+        window = self._window(circles, start)
+        if window is not None:
+            # first around the circles within the window only (the planning's cost grows fast with
+            # the circles): kept when no path exists (none then exists around more obstacles
+            # either) or when the path is no longer than the window's bound (then it lies inside
+            # the window, where the circles left out cannot reach: it keeps the margin from them)
+            kept, bound = window
+            move, res, doc = self._plan(kept, start, budget)
+            self.windowed += 1
+            if res.ok and (move.length if move is not None else 0.0) + float(res.length_mm or 0.0) > bound:
+                move, res, doc = None, None, None  # longer than the window: plan around everything
+                self.window_misses += 1
+        if res is None:
+            move, res, doc = self._plan(circles, start, budget)
         doc["source"] = "replan"
         doc["sensed"] = [c.to_dict() for c in circles]
         reference = None

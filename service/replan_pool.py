@@ -31,14 +31,39 @@ from concurrent.futures.process import BrokenProcessPool
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReplanPool", "warm_up"]
+__all__ = ["ReplanPool", "ordinary_scheduling", "warm_up"]
+
+
+def ordinary_scheduling() -> None:
+    """In a replanning thread or worker process (the pools' initializer): ordinary time-sharing
+    scheduling (SCHED_OTHER, nice 0 or above). A thread or a process inherits the scheduling of
+    the thread that creates it, and the pools create theirs lazily, at a submission, which comes
+    from the control thread: SCHED_FIFO (or nice -10) there. A planning of 5-30 ms of CPU (a
+    back-to-back series after a discarded path; the worker's warm-up after a restart: about a
+    second) at real-time priority preempts everything else on its core but other real-time
+    threads: the simulator, the Zenoh threads that deliver the odometry (measured: a replanning
+    thread created by a SCHED_FIFO thread runs SCHED_FIFO)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+    try:
+        tid = threading.get_native_id()
+        if os.getpriority(os.PRIO_PROCESS, tid) < 0:
+            os.setpriority(os.PRIO_PROCESS, tid, 0)
+    except (AttributeError, OSError):
+        pass
 
 
 def _watch_parent(parent_pid: int) -> None:
-    """In the worker (the pool's initializer): exit as soon as the service that spawned it is gone
-    (a service killed outright does not shut its pool down: the worker would be left behind)."""
+    """In the worker (the pool's initializer): ordinary scheduling (:func:`ordinary_scheduling`),
+    and exit as soon as the service that spawned it is gone (a service killed outright does not
+    shut its pool down: the worker would be left behind)."""
     import os
     import time
+
+    ordinary_scheduling()
 
     def watch() -> None:
         while os.getppid() == parent_pid:
@@ -115,7 +140,7 @@ class ReplanPool:
                 self._pool = None
                 self._start_locked()
             if self._thread is None:
-                self._thread = ThreadPoolExecutor(1, thread_name_prefix="replan")
+                self._thread = ThreadPoolExecutor(1, thread_name_prefix="replan", initializer=ordinary_scheduling)
             self.in_thread += 1
             return self._thread.submit(fn, *args)
 

@@ -244,3 +244,54 @@ def test_the_worker_process_goes_when_the_service_is_killed_outright():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def _fifo_allowed() -> bool:
+    import os
+
+    try:
+        pol = os.sched_getscheduler(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, pol, os.sched_param(0))
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+def test_a_replanning_never_inherits_the_control_threads_real_time_priority():
+    """The control thread runs SCHED_FIFO when it may (service/control.py); the pools' thread and
+    worker process are created lazily, at a submission from it, and would inherit it: a planning at
+    real-time priority starves the simulator and the threads that deliver the odometry."""
+    import os
+    import threading
+    import time
+
+    import pytest
+
+    from service.replan_pool import ReplanPool
+
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
+    out: dict = {}
+
+    def control_thread():
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        pool = ReplanPool("thread")
+        try:
+            out["thread"] = pool.submit(os.sched_getscheduler, 0).result(10)
+        finally:
+            pool.shutdown()
+        pool = ReplanPool("process")  # not started: the process is spawned from this thread
+        try:
+            out["before_warm"] = pool.submit(os.sched_getscheduler, 0).result(10)  # in the thread
+            deadline = time.monotonic() + 60.0
+            while not pool.warm and time.monotonic() < deadline:
+                time.sleep(0.05)
+            out["process"] = pool.submit(os.sched_getscheduler, 0).result(30) if pool.warm else None
+        finally:
+            pool.shutdown()
+
+    t = threading.Thread(target=control_thread)
+    t.start()
+    t.join(120)
+    assert out == {"thread": os.SCHED_OTHER, "before_warm": os.SCHED_OTHER, "process": os.SCHED_OTHER}, out

@@ -22,6 +22,7 @@ behaviour).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -54,6 +55,36 @@ def ordinary_scheduling() -> None:
             os.setpriority(os.PRIO_PROCESS, tid, 0)
     except (AttributeError, OSError):
         pass
+
+
+@contextlib.contextmanager
+def _ordinary_while():
+    """The calling thread at ordinary scheduling for the block, restored after: what the pools
+    create meanwhile (the worker process, whose interpreter start and imports run before any
+    initializer; the executor's manager thread; the fallback thread) starts ordinary. A no-op in
+    a thread that is ordinary already (the service's main thread at :meth:`ReplanPool.start`)."""
+    saved = None
+    try:
+        tid = threading.get_native_id()
+        pol, prio = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+        nice = os.getpriority(os.PRIO_PROCESS, tid)
+        if pol != os.SCHED_OTHER or nice < 0:
+            saved = (pol, prio, nice)
+            ordinary_scheduling()
+    except (AttributeError, OSError):
+        saved = None
+    try:
+        yield
+    finally:
+        if saved is not None:
+            pol, prio, nice = saved
+            try:
+                if nice < 0:
+                    os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+                if pol != os.SCHED_OTHER:
+                    os.sched_setscheduler(0, pol, os.sched_param(prio))
+            except OSError:
+                log.warning("could not restore the control thread's scheduling after a replanning submission")
 
 
 def _watch_parent(parent_pid: int) -> None:
@@ -118,7 +149,9 @@ class ReplanPool:
         return w is not None and w.done() and not w.cancelled() and w.exception() is None
 
     def submit(self, fn, *args) -> Future:
-        with self._lock:
+        # called from the control thread (SCHED_FIFO when it may be): what is created here inherits
+        # the creating thread's scheduling
+        with self._lock, _ordinary_while():
             if self.closed:
                 raise RuntimeError("the replanning pool is shut down")
             self._start_locked()

@@ -295,3 +295,30 @@ def test_a_replanning_never_inherits_the_control_threads_real_time_priority():
     t.start()
     t.join(120)
     assert out == {"thread": os.SCHED_OTHER, "before_warm": os.SCHED_OTHER, "process": os.SCHED_OTHER}, out
+
+
+def test_a_submission_from_a_real_time_thread_leaves_its_scheduling_as_it_was():
+    import os
+    import threading
+
+    import pytest
+
+    from service.replan_pool import ReplanPool
+
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
+    out: dict = {}
+
+    def control_thread():
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        pool = ReplanPool("thread")
+        try:
+            out["job"] = pool.submit(os.sched_getscheduler, 0).result(10)
+        finally:
+            pool.shutdown()
+        out["after"] = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+
+    t = threading.Thread(target=control_thread)
+    t.start()
+    t.join(60)
+    assert out == {"job": os.SCHED_OTHER, "after": (os.SCHED_FIFO, 10)}, out

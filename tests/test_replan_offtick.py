@@ -322,3 +322,23 @@ def test_a_submission_from_a_real_time_thread_leaves_its_scheduling_as_it_was():
     t.start()
     t.join(60)
     assert out == {"job": os.SCHED_OTHER, "after": (os.SCHED_FIFO, 10)}, out
+
+
+def test_a_path_planned_off_the_tick_is_entered_near_its_start_not_where_it_passes_by_later():
+    """A replanning from a robot held close to something starts with a back-out move; the path
+    after it may pass by the start again. The robot has crept 3 mm on meanwhile: the entry point is
+    on the back-out (what the robot can have driven of the new path since the submission), not the
+    later pass 1 mm from it (the back-out skipped: the reference drove it on toward the obstacle)."""
+    from nav.mission.replan import Replan
+
+    gate = Gate()
+    run, clock = _run(gate)
+    _drive(run, clock, 5)
+    pieces = [Line((0.0, 0.0), (-150.0, 0.0)), Line((-150.0, 0.0), (-150.0, 100.0)),
+              Line((-150.0, 100.0), (150.0, -100.0)), Line((150.0, -100.0), (3000.0, 0.0))]
+    ref = Reference(pieces, cruise_speed_mm_s=200.0, start_point=(0.0, 0.0), heading=0.0)
+    now = clock.monotonic()
+    run._apply_replan(Replan(True, ref, {"source": "replan"}, 1.0, ()), now, (3.0, -1.0, 0.0), now - 0.1, (),  # noqa: SLF001
+                      (), 0.1)
+    assert run.reference is ref
+    assert run._ref_t < 0.5, run._ref_t  # noqa: SLF001 - on the back-out, not 250+ mm along

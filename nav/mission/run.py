@@ -367,7 +367,7 @@ class MissionRun:
             else:
                 if poly is not None:
                     rp.adopt(r.reference, poly)  # the conflict check's sampling, made off the tick
-                if r.ok and r.reference is not None and self._off_path(r.reference, pose):
+                if r.ok and r.reference is not None and self._off_path(r.reference, pose, now - submitted):
                     # the robot drove on along the old path meanwhile and the new one leaves it: plan
                     # again from here (the latency still counts from the first trigger)
                     self.replans_discarded += 1
@@ -412,11 +412,19 @@ class MissionRun:
         r = rp.replan(pose, sensed, speed)
         self._apply_replan(r, now, pose, trigger, hits, sensed, None)
 
-    def _off_path(self, reference: Reference, pose) -> bool:
+    def _entry_s(self, reference: Reference, pose, elapsed: float) -> float:
+        """Where the robot at ``pose`` is on ``reference``, a path planned off the tick from where
+        the robot was ``elapsed`` s ago (arc length, mm): the nearest point on the stretch it can
+        have driven of it meanwhile (the re-entry distance plus the path's cruise speed times
+        ``elapsed``), not a later part that passes by (a path that starts with a back-out move and
+        comes back past the start: entered on that pass, the back-out was skipped)."""
+        reach = self.replan_reentry_mm + max(reference.cruise_speed, abs(self._v_eff)) * max(elapsed, 0.0)
+        return reference.nearest_s(pose[0], pose[1], hint=0.0, window_mm=reach)
+
+    def _off_path(self, reference: Reference, pose, elapsed: float) -> bool:
         """The robot at ``pose`` is farther than :attr:`replan_reentry_mm` from ``reference``
-        (a path planned off the tick, from where the robot was at the submission)."""
-        s = reference.nearest_s(pose[0], pose[1], hint=0.0)
-        x, y, _, _ = reference.pose_at_s(s)
+        (a path planned off the tick, from where the robot was ``elapsed`` s ago)."""
+        x, y, _, _ = reference.pose_at_s(self._entry_s(reference, pose, elapsed))
         return math.hypot(x - pose[0], y - pose[1]) > self.replan_reentry_mm
 
     def _apply_replan(self, r, now: float, pose, trigger: float, hits, sensed, elapsed: float | None) -> None:
@@ -432,7 +440,7 @@ class MissionRun:
             # off the tick: entered at the robot's place on it (it started where the robot was at
             # the submission; the robot drove on meanwhile)
             self._ref_t = 0.0 if elapsed is None else r.reference.time_at_s(
-                r.reference.nearest_s(pose[0], pose[1], hint=0.0))
+                self._entry_s(r.reference, pose, elapsed))
             self._rate = 1.0
             self.replans += 1
             self.waiting = False

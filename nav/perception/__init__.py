@@ -20,8 +20,8 @@ Model (docs/perception.md):
   (the last ``point_window_s``, moved by the track's velocity to the current time), padded by
   ``pad_mm`` (a return marks the near surface of something that extends behind it).
 * **Velocity.** An alpha-beta filter on the centre of each update's points; reported (else
-  None) once the track is older than ``min_age_for_velocity_s``, its speed exceeds
-  ``min_speed_mm_s`` and it gathers the track's recent points tighter than a static fit does.
+  None) once the track is older than ``min_age_for_velocity_s`` and its speed exceeds
+  ``min_speed_mm_s``.
 * **Forgetting.** A beam that passes through a track's centre (free space up to its range or to
   the end of its interval) counts a miss; ``forget_misses`` misses in a row forget it. A track not
   seen for ``static_timeout_s`` (``moving_timeout_s`` when it moves) is forgotten too.

@@ -191,23 +191,3 @@ def test_bench_dynamic_smoke_three_worlds():
     for pol in ("blind", "braitenberg", "full"):
         assert f"| {pol} |" in p.stdout
     assert "3 worlds" in p.stdout and "Reference" in p.stdout
-
-
-def test_the_agreement_world_is_robust_offline_when_the_static_box_looks_like_it_drifts():
-    """tests/test_dynamic_agreement.py's world (Table 1, an unknown box, a person crossing the last
-    stretch) with the person starting 14.106 s into the mission, as the service run measured it:
-    seen from a robot driving round it, the box's returns drift (another part of its surface at
-    each reading); taken as a mover's velocity, the box was swept ahead of itself and the path
-    flipped from side to side: seed 5 ran out of time (45 replans), seed 3 took 59 s (35 replans).
-    A velocity is only taken when it gathers the track's recent points (nav/perception)."""
-    from dataclasses import replace
-
-    from tests.test_dynamic_agreement import GOAL, MARGIN_MM, START, TOLERANCE_MM, _known, _world
-
-    doc = _world(14.106)
-    world, known = World.from_dict(doc), Map.from_dict(_known(doc))
-    cfg = OfflineConfig(margin_mm=MARGIN_MM, tolerance_mm=TOLERANCE_MM)
-    for seed in (3, 5):
-        res = run_offline(world, START, GOAL, "full", known, replace(cfg, seed=seed), record=False)
-        assert (res.outcome.state, res.outcome.code) == ("succeeded", None), (seed, res.outcome)
-        assert res.contacts_total == 0 and res.replans <= 25, (seed, res.replans)

@@ -93,9 +93,6 @@ class _Track:
     misses: int = 0
     radius: float = 0.0
     center: tuple[float, float] = (0.0, 0.0)
-    #: the filter's velocity explains the recent points better than a static object does (see
-    #: :meth:`Perception._fit`): only then is it reported
-    moving: bool = False
 
 
 class Perception:
@@ -320,12 +317,6 @@ class Perception:
         return (tr.center[0] + tr.vx * dt, tr.center[1] + tr.vy * dt)
 
     def _velocity(self, tr: _Track) -> tuple[float, float] | None:
-        if not tr.moving:
-            return None
-        return self._candidate_velocity(tr)
-
-    def _candidate_velocity(self, tr: _Track) -> tuple[float, float] | None:
-        """The filter's velocity once the track is old enough and fast enough, else None."""
         if tr.last_seen - tr.first_seen < self.min_age_for_velocity_s:
             return None
         if math.hypot(tr.vx, tr.vy) < self.min_speed_mm_s:
@@ -392,38 +383,21 @@ class Perception:
             self._bump(stamp)
 
     def _fit(self, tr: _Track, t: float) -> None:
-        """The track's circle at time ``t``: around its recent points, moved by its velocity when it
-        moves. Whether it moves is decided here, on the points themselves: the filter's velocity
-        (the drift of each update's centroid) is taken only when the points moved by it to ``t``
-        gather tighter than the points left where they were. A static object seen from a robot
-        that drives past it shows another part of its surface at each reading: the centroid
-        drifts (measured: 100-130 mm/s on the Table 1 box) though nothing moves, and moving its
-        points by that drift smears them; a mover's points line up along its track, and moving
-        them by its velocity gathers them."""
+        """The track's circle at time ``t``: around its recent points moved by its velocity."""
         while tr.points and tr.points[0][0] < t - self.point_window_s:
             tr.points.popleft()
-        if not tr.points:
+        vel = self._velocity(tr)
+        vx, vy = vel if vel is not None else (0.0, 0.0)
+        pts = [(px + vx * (t - s), py + vy * (t - s)) for s, px, py in tr.points]
+        if not pts:
             return
-        still = self._circle([(px, py) for _, px, py in tr.points])
-        cand = self._candidate_velocity(tr)
-        best, tr.moving = still, False
-        if cand is not None:
-            vx, vy = cand
-            moved = self._circle([(px + vx * (t - s), py + vy * (t - s)) for s, px, py in tr.points])
-            if moved[2] < still[2]:
-                best, tr.moving = moved, True
-        cx, cy, r = best
-        tr.center = (cx, cy)
-        tr.radius = min(max(r + self.pad_mm, self.min_radius_mm), self.max_radius_mm)
-        tr.t = t if tr.t < t else tr.t
-
-    @staticmethod
-    def _circle(pts) -> tuple[float, float, float]:
-        """(cx, cy, r) mm: the centre of the points' bounding box and the farthest point from it."""
         xs = [p[0] for p in pts]
         ys = [p[1] for p in pts]
         cx, cy = 0.5 * (min(xs) + max(xs)), 0.5 * (min(ys) + max(ys))
-        return cx, cy, max(math.hypot(p[0] - cx, p[1] - cy) for p in pts)
+        r = max(math.hypot(p[0] - cx, p[1] - cy) for p in pts) + self.pad_mm
+        tr.center = (cx, cy)
+        tr.radius = min(max(r, self.min_radius_mm), self.max_radius_mm)
+        tr.t = t if tr.t < t else tr.t
 
     def _bump(self, stamp: float) -> None:
         self.version += 1

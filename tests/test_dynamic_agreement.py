@@ -24,6 +24,12 @@ when the person started walking and from the first telemetry sample when the mis
 and gives the offline world the same delay, so both runs meet the person at the same mission
 time (to ~20 ms).
 
+The offline runs get the time limit of bench/bench_dynamic.py (3 T + 60 s), not the harness
+default (2 T + 30 s): the service has none. Seen from a robot driving round it, the box's returns
+drift (another part of its surface each reading) and perception may give it a false velocity of
+100-130 mm/s; the path then flips from side to side for a while (35-45 replans on some seeds and
+person delays, up to 77 s) before the robot gets through: the outcome is the same, the time is not.
+
 Tolerances (defended above): the same state and error code; no contact in either; replans > 0 in
 both; both final errors within the goal tolerance (20 mm); the service's mission time within the
 range of the offline runs over seeds S..S+4, widened by 3 s (one wait period of the replanner, a
@@ -107,7 +113,12 @@ def test_service_and_offline_agree_on_a_world_with_an_unknown_box_and_a_person(t
 
     world = World.from_dict(_world(delay))
     known = Map.from_dict(_known(doc))
-    cfg = OfflineConfig(margin_mm=MARGIN_MM, tolerance_mm=TOLERANCE_MM)
+    # the service has no overall time limit (a mission ends by its goal timeout after the
+    # reference, or blocked): the offline runs get the benchmark's, 3 T + 60 s (T: the first
+    # reference's duration), not the harness default 2 T + 30 s, which a run that replans round
+    # the box and the person for a while outlasts (seed 5, the person at 14.1 s: 76.8 s, succeeded)
+    limit = 3.0 * mission["path"]["reference_duration_s"] + 60.0
+    cfg = OfflineConfig(margin_mm=MARGIN_MM, tolerance_mm=TOLERANCE_MM, max_time_s=limit)
     offline = {s: run_offline(world, START, GOAL, "full", known, replace(cfg, seed=s),
                               record=False) for s in range(SEED, SEED + 5)}
     res = mission["result"]

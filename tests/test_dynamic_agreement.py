@@ -11,7 +11,7 @@ person (replan, or wait while the person stands in its way).
 
 Why this world: its outcome does not hang on timing. Over sensor-noise seeds and over the
 person's start time (0..12 s into the mission) the offline run always succeeds without any
-contact, while the time to the goal varies with both (25..43 s measured: which side of the box,
+contact, while the time to the goal varies with both (25..43 s measured before dyn and dynsvc were merged, 26..77 s after: which side of the box,
 how long the robot waits for the person). The service is the same pipeline on the wall clock:
 its sensor readings are sampled at other instants than the offline run's (so its noise is
 another draw of the same seed's process) and its ticks jitter, so it cannot follow the offline

@@ -191,3 +191,28 @@ def test_bench_dynamic_smoke_three_worlds():
     for pol in ("blind", "braitenberg", "full"):
         assert f"| {pol} |" in p.stdout
     assert "3 worlds" in p.stdout and "Reference" in p.stdout
+
+
+def test_the_agreement_world_succeeds_offline_within_the_benchmarks_time_limit():
+    """tests/test_dynamic_agreement.py's world with the person starting 14.106 s into the mission
+    (as a service run measured it), seed 5: perception gives the static box a false velocity
+    (its returns drift as the robot drives round it), the path flips from side to side (45
+    replans), and the robot gets through at 76.8 s, past the harness default 2 T + 30 s (72.5 s:
+    failed goal_not_reached) but within the benchmark's 3 T + 60 s, which the agreement test uses
+    (the service has no overall limit)."""
+    from dataclasses import replace
+
+    from tests.test_dynamic_agreement import GOAL, MARGIN_MM, START, TOLERANCE_MM, _known, _world
+
+    doc = _world(14.106)
+    world, known = World.from_dict(doc), Map.from_dict(_known(doc))
+    cfg = OfflineConfig(margin_mm=MARGIN_MM, tolerance_mm=TOLERANCE_MM, seed=5)
+    from nav.mission import mission_reference
+    from nav.tracking.reference import plan_backing_out
+
+    move, plan, _ = plan_backing_out(known, START[:2], GOAL, cfg.planner, margin_mm=MARGIN_MM)
+    T = mission_reference(plan.segments, START, cfg.speed_mm_s, cfg.accel_mm_s2, TOLERANCE_MM,
+                          back_out=move).duration_s  # the first reference's duration (21.2 s)
+    res = run_offline(world, START, GOAL, "full", known, replace(cfg, max_time_s=3.0 * T + 60.0), record=False)
+    assert (res.outcome.state, res.outcome.code) == ("succeeded", None), res.outcome
+    assert res.contacts_total == 0

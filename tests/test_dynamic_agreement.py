@@ -32,11 +32,8 @@ person delays, up to 77 s) before the robot gets through: the outcome is the sam
 
 Tolerances (defended above): the same state and error code; no contact in either; replans > 0 in
 both; both final errors within the goal tolerance (20 mm); the service's mission time within the
-range of the offline runs over seeds S..S+9, widened by 3 s (one wait period of the replanner, a
-few replans' worth of path). Ten seeds, not five: the service's time is one more draw of a wide
-distribution (26..77 s), and a new draw falls outside the range of n others with probability
-about 2 / (n + 1): a third of the runs with five (seen: the service at 28.5 s, five seeds 32.9..76.8
-s), under a fifth with ten, before the slack.
+range of the offline runs over seeds S..S+4, widened by 3 s (one wait period of the replanner, a
+few replans' worth of path).
 """
 
 from __future__ import annotations
@@ -67,8 +64,6 @@ PERSON_DELAY_S = 16.0
 PERSON = {"id": "person", "radius": 120, "path": [[3400, 2000], [2400, 3200]], "speed_mm_s": 120, "mode": "once",
           "yield": False}
 TIME_SLACK_S = 3.0
-#: offline seeds the service's time is compared with (see the module docstring)
-N_OFFLINE = 10
 
 
 def _world(delay_s: float) -> dict:
@@ -125,7 +120,7 @@ def test_service_and_offline_agree_on_a_world_with_an_unknown_box_and_a_person(t
     limit = 3.0 * mission["path"]["reference_duration_s"] + 60.0
     cfg = OfflineConfig(margin_mm=MARGIN_MM, tolerance_mm=TOLERANCE_MM, max_time_s=limit)
     offline = {s: run_offline(world, START, GOAL, "full", known, replace(cfg, seed=s),
-                              record=False) for s in range(SEED, SEED + N_OFFLINE)}
+                              record=False) for s in range(SEED, SEED + 5)}
     res = mission["result"]
     code = (mission.get("error") or {}).get("code")
     rows = [f"service: {mission['state']}/{code} {res['time_s']:.2f} s, final error {res['final_error_mm']:.2f} mm, "

@@ -29,6 +29,10 @@ default (2 T + 30 s): the service has none. Seen from a robot driving round it, 
 drift (another part of its surface each reading) and perception may give it a false velocity of
 100-130 mm/s; the path then flips from side to side for a while (35-45 replans on some seeds and
 person delays, up to 77 s) before the robot gets through: the outcome is the same, the time is not.
+Known remaining flakiness, of the pipeline itself (offline, in the tick, so not the off-tick
+replanning): with ten seeds instead of five, one seed in ten failed in each of two runs (seed 10,
+the person at 13.3 s: 63 replans, goal_not_reached at 124 s; seed 8 at 13.6 s: tracking_diverged
+at 21 s, 959 mm from the goal, the signature of the service failure seen once).
 
 Tolerances (defended above): the same state and error code; no contact in either; replans > 0 in
 both; both final errors within the goal tolerance (20 mm); the service's mission time within the

@@ -22,6 +22,7 @@ behaviour).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -31,14 +32,69 @@ from concurrent.futures.process import BrokenProcessPool
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReplanPool", "warm_up"]
+__all__ = ["ReplanPool", "ordinary_scheduling", "warm_up"]
+
+
+def ordinary_scheduling() -> None:
+    """In a replanning thread or worker process (the pools' initializer): ordinary time-sharing
+    scheduling (SCHED_OTHER, nice 0 or above). A thread or a process inherits the scheduling of
+    the thread that creates it, and the pools create theirs lazily, at a submission, which comes
+    from the control thread: SCHED_FIFO (or nice -10) there. A planning of 5-30 ms of CPU (a
+    back-to-back series after a discarded path; the worker's warm-up after a restart: about a
+    second) at real-time priority preempts everything else on its core but other real-time
+    threads: the simulator, the Zenoh threads that deliver the odometry (measured: a replanning
+    thread created by a SCHED_FIFO thread runs SCHED_FIFO)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+    try:
+        tid = threading.get_native_id()
+        if os.getpriority(os.PRIO_PROCESS, tid) < 0:
+            os.setpriority(os.PRIO_PROCESS, tid, 0)
+    except (AttributeError, OSError):
+        pass
+
+
+@contextlib.contextmanager
+def _ordinary_while():
+    """The calling thread at ordinary scheduling for the block, restored after: what the pools
+    create meanwhile (the worker process, whose interpreter start and imports run before any
+    initializer; the executor's manager thread; the fallback thread) starts ordinary. A no-op in
+    a thread that is ordinary already (the service's main thread at :meth:`ReplanPool.start`)."""
+    saved = None
+    try:
+        tid = threading.get_native_id()
+        pol, prio = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+        nice = os.getpriority(os.PRIO_PROCESS, tid)
+        if pol != os.SCHED_OTHER or nice < 0:
+            saved = (pol, prio, nice)
+            ordinary_scheduling()
+    except (AttributeError, OSError):
+        saved = None
+    try:
+        yield
+    finally:
+        if saved is not None:
+            pol, prio, nice = saved
+            try:
+                if nice < 0:
+                    os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+                if pol != os.SCHED_OTHER:
+                    os.sched_setscheduler(0, pol, os.sched_param(prio))
+            except OSError:
+                log.warning("could not restore the control thread's scheduling after a replanning submission")
 
 
 def _watch_parent(parent_pid: int) -> None:
-    """In the worker (the pool's initializer): exit as soon as the service that spawned it is gone
-    (a service killed outright does not shut its pool down: the worker would be left behind)."""
+    """In the worker (the pool's initializer): ordinary scheduling (:func:`ordinary_scheduling`),
+    and exit as soon as the service that spawned it is gone (a service killed outright does not
+    shut its pool down: the worker would be left behind)."""
     import os
     import time
+
+    ordinary_scheduling()
 
     def watch() -> None:
         while os.getppid() == parent_pid:
@@ -93,7 +149,9 @@ class ReplanPool:
         return w is not None and w.done() and not w.cancelled() and w.exception() is None
 
     def submit(self, fn, *args) -> Future:
-        with self._lock:
+        # called from the control thread (SCHED_FIFO when it may be): what is created here inherits
+        # the creating thread's scheduling
+        with self._lock, _ordinary_while():
             if self.closed:
                 raise RuntimeError("the replanning pool is shut down")
             self._start_locked()
@@ -115,7 +173,7 @@ class ReplanPool:
                 self._pool = None
                 self._start_locked()
             if self._thread is None:
-                self._thread = ThreadPoolExecutor(1, thread_name_prefix="replan")
+                self._thread = ThreadPoolExecutor(1, thread_name_prefix="replan", initializer=ordinary_scheduling)
             self.in_thread += 1
             return self._thread.submit(fn, *args)
 

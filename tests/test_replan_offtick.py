@@ -245,3 +245,101 @@ def test_the_worker_process_goes_when_the_service_is_killed_outright():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def _fifo_allowed() -> bool:
+    import os
+
+    try:
+        pol = os.sched_getscheduler(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, pol, os.sched_param(0))
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+def test_a_replanning_never_inherits_the_control_threads_real_time_priority():
+    """The control thread runs SCHED_FIFO when it may (service/control.py); the pools' thread and
+    worker process are created lazily, at a submission from it, and would inherit it: a planning at
+    real-time priority starves the simulator and the threads that deliver the odometry."""
+    import os
+    import threading
+    import time
+
+    import pytest
+
+    from service.replan_pool import ReplanPool
+
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
+    out: dict = {}
+
+    def control_thread():
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        pool = ReplanPool("thread")
+        try:
+            out["thread"] = pool.submit(os.sched_getscheduler, 0).result(10)
+        finally:
+            pool.shutdown()
+        pool = ReplanPool("process")  # not started: the process is spawned from this thread
+        try:
+            out["before_warm"] = pool.submit(os.sched_getscheduler, 0).result(10)  # in the thread
+            deadline = time.monotonic() + 60.0
+            while not pool.warm and time.monotonic() < deadline:
+                time.sleep(0.05)
+            out["process"] = pool.submit(os.sched_getscheduler, 0).result(30) if pool.warm else None
+        finally:
+            pool.shutdown()
+
+    t = threading.Thread(target=control_thread)
+    t.start()
+    t.join(120)
+    assert out == {"thread": os.SCHED_OTHER, "before_warm": os.SCHED_OTHER, "process": os.SCHED_OTHER}, out
+
+
+def test_a_submission_from_a_real_time_thread_leaves_its_scheduling_as_it_was():
+    import os
+    import threading
+
+    import pytest
+
+    from service.replan_pool import ReplanPool
+
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
+    out: dict = {}
+
+    def control_thread():
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        pool = ReplanPool("thread")
+        try:
+            out["job"] = pool.submit(os.sched_getscheduler, 0).result(10)
+        finally:
+            pool.shutdown()
+        out["after"] = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+
+    t = threading.Thread(target=control_thread)
+    t.start()
+    t.join(60)
+    assert out == {"job": os.SCHED_OTHER, "after": (os.SCHED_FIFO, 10)}, out
+
+
+def test_a_path_planned_off_the_tick_is_entered_near_its_start_not_where_it_passes_by_later():
+    """A replanning from a robot held close to something starts with a back-out move; the path
+    after it may pass by the start again. The robot has crept 3 mm on meanwhile: the entry point is
+    on the back-out (what the robot can have driven of the new path since the submission), not the
+    later pass 1 mm from it (the back-out skipped: the reference drove it on toward the obstacle)."""
+    from nav.mission.replan import Replan
+
+    gate = Gate()
+    run, clock = _run(gate)
+    _drive(run, clock, 5)
+    pieces = [Line((0.0, 0.0), (-150.0, 0.0)), Line((-150.0, 0.0), (-150.0, 100.0)),
+              Line((-150.0, 100.0), (150.0, -100.0)), Line((150.0, -100.0), (3000.0, 0.0))]
+    ref = Reference(pieces, cruise_speed_mm_s=200.0, start_point=(0.0, 0.0), heading=0.0)
+    now = clock.monotonic()
+    run._apply_replan(Replan(True, ref, {"source": "replan"}, 1.0, ()), now, (3.0, -1.0, 0.0), now - 0.1, (),  # noqa: SLF001
+                      (), 0.1)
+    assert run.reference is ref
+    assert run._ref_t < 0.5, run._ref_t  # noqa: SLF001 - on the back-out, not 250+ mm along

@@ -18,8 +18,8 @@ marked ``@pytest.mark.serial``: the ones that assert real-time windows (control-
 overruns, stop latencies, deadman windows, publish rates, the soak), which must not share the
 CPU with other tests. Under xdist every test is put in the group of its module (one worker
 runs a whole module, so a module-scoped ``stack`` starts once), except the modules in
-``_SHARED_GROUPS`` that share a session fixture with side effects on the tree (the agent's
-build). Serial tests selected together with ``-n`` are not run there (a line in the summary says
+``_SHARED_GROUPS``: those that share a session fixture with side effects on the tree (the agent's
+build), and the heaviest real-time missions, which run one after another. Serial tests selected together with ``-n`` are not run there (a line in the summary says
 so): they run in the serial pass. Ports come from :func:`tests.support.ports.free_port`
 (distinct across the workers); temporary directories are per test (``tmp_path``).
 """
@@ -41,7 +41,13 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 #: modules that must run on one xdist worker: test_real_robot uses test_agent's session fixture
 #: ``agent_bin`` (``make -B -C agent asan``: two workers building at once would overwrite the
 #: binary the other one runs)
-_SHARED_GROUPS = {"test_real_robot": "test_agent"}
+_SHARED_GROUPS = {"test_real_robot": "test_agent",
+                  # the heaviest real-time missions (a simulator with its sensor models, the service,
+                  # some a Chromium): one at a time on one worker. Two of them side by side on the 2
+                  # cores starved a simulator past the service's 300 ms odometry-age limit
+                  # (robot_lost) in a quiet-machine run
+                  "test_dynamic_service": "realtime-missions", "test_dashboard_fixes": "realtime-missions",
+                  "test_dashboard_browser": "realtime-missions", "test_dashboard_dynamic": "realtime-missions"}
 
 
 def _in_xdist(config) -> bool:

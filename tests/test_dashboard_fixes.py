@@ -209,6 +209,7 @@ def test_a_bad_pasted_map_is_refused_with_the_services_message_and_the_page_keep
         page.close()
 
 
+@pytest.mark.serial  # a real-time mission watched from two Chromium tabs: beside other workers it ended robot_lost
 def test_a_mission_started_over_http_is_drawn_with_its_map_and_the_view_fits_it(browser, idle):  # noqa: F811
     page = Page(browser, idle, 1280, 720)
     pages = [page]

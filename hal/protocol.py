@@ -468,27 +468,19 @@ def parse_command(line: bytes, dialect: str = "agent") -> tuple[str, tuple[int, 
     reason to send back is :func:`error_reason` of the exception (with the same dialect).
     """
     letter, fields = _split(line)
-    if _check_dialect(dialect):
-        if letter not in REV1_ARG_COUNTS:
-            raise _CommandError("unknown_command", f"unknown command {letter!r}")
-        try:
-            args = tuple(_parse_int(f) for f in fields)
-        except ProtocolError as exc:
-            raise _CommandError("bad_args", str(exc)) from exc
-        if len(args) != REV1_ARG_COUNTS[letter]:
-            raise _CommandError("bad_args", f"{letter} takes {REV1_ARG_COUNTS[letter]} arguments, got {len(args)}")
-        return letter, args
-    if letter in UNSUPPORTED_LETTERS:
+    rev1 = _check_dialect(dialect)
+    if not rev1 and letter in UNSUPPORTED_LETTERS:
         raise _CommandError("unsupported", f"command {letter!r} is not served")
-    known = AGENT_LETTERS if dialect == "agent" else STOCK_LETTERS
+    known = REV1_ARG_COUNTS if rev1 else AGENT_LETTERS if dialect == "agent" else STOCK_LETTERS
     if letter not in known:
         raise _CommandError("unknown_command", f"unknown command {letter!r}")
     try:
         args = tuple(_parse_int(f) for f in fields)
     except ProtocolError as exc:
         raise _CommandError("bad_args", str(exc)) from exc
-    if not _count_ok(letter, len(args)):
-        raise _CommandError("bad_args", f"{letter} takes {ARG_COUNTS[letter]} arguments, got {len(args)}")
+    if not (len(args) == REV1_ARG_COUNTS[letter] if rev1 else _count_ok(letter, len(args))):
+        counts = REV1_ARG_COUNTS if rev1 else ARG_COUNTS
+        raise _CommandError("bad_args", f"{letter} takes {counts[letter]} arguments, got {len(args)}")
     return letter, args
 
 

@@ -259,17 +259,13 @@ def _fifo_allowed() -> bool:
         return False
 
 
-def test_a_replanning_never_inherits_the_control_threads_real_time_priority():
-    """The control thread runs SCHED_FIFO when it may (service/control.py); the pools' thread and
-    worker process are created lazily, at a submission from it, and would inherit it: a planning at
-    real-time priority starves the simulator and the threads that deliver the odometry."""
+def _in_a_fifo_thread(body, timeout_s: float) -> dict:
+    """Run ``body(out)`` in a thread at SCHED_FIFO priority 10 (as the service's control thread) and
+    return what it put in ``out``. Skips where SCHED_FIFO is not permitted (no CAP_SYS_NICE)."""
     import os
     import threading
-    import time
 
     import pytest
-
-    from service.replan_pool import ReplanPool
 
     if not _fifo_allowed():
         pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
@@ -277,6 +273,24 @@ def test_a_replanning_never_inherits_the_control_threads_real_time_priority():
 
     def control_thread():
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        body(out)
+
+    t = threading.Thread(target=control_thread)
+    t.start()
+    t.join(timeout_s)
+    return out
+
+
+def test_a_replanning_never_inherits_the_control_threads_real_time_priority():
+    """The control thread runs SCHED_FIFO when it may (service/control.py); the pools' thread and
+    worker process are created lazily, at a submission from it, and would inherit it: a planning at
+    real-time priority starves the simulator and the threads that deliver the odometry."""
+    import os
+    import time
+
+    from service.replan_pool import ReplanPool
+
+    def body(out):
         pool = ReplanPool("thread")
         try:
             out["thread"] = pool.submit(os.sched_getscheduler, 0).result(10)
@@ -292,26 +306,16 @@ def test_a_replanning_never_inherits_the_control_threads_real_time_priority():
         finally:
             pool.shutdown()
 
-    t = threading.Thread(target=control_thread)
-    t.start()
-    t.join(120)
+    out = _in_a_fifo_thread(body, 120)
     assert out == {"thread": os.SCHED_OTHER, "before_warm": os.SCHED_OTHER, "process": os.SCHED_OTHER}, out
 
 
 def test_a_submission_from_a_real_time_thread_leaves_its_scheduling_as_it_was():
     import os
-    import threading
-
-    import pytest
 
     from service.replan_pool import ReplanPool
 
-    if not _fifo_allowed():
-        pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
-    out: dict = {}
-
-    def control_thread():
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    def body(out):
         pool = ReplanPool("thread")
         try:
             out["job"] = pool.submit(os.sched_getscheduler, 0).result(10)
@@ -319,9 +323,7 @@ def test_a_submission_from_a_real_time_thread_leaves_its_scheduling_as_it_was():
             pool.shutdown()
         out["after"] = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
 
-    t = threading.Thread(target=control_thread)
-    t.start()
-    t.join(60)
+    out = _in_a_fifo_thread(body, 60)
     assert out == {"job": os.SCHED_OTHER, "after": (os.SCHED_FIFO, 10)}, out
 
 

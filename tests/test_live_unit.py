@@ -91,6 +91,7 @@ def _frames(ws, n: int) -> list[dict]:
     return out
 
 
+@pytest.mark.serial  # a mission on the wall clock (in-process robot): beside other workers it once ended failed
 def test_ws_live_in_process_hello_frames_and_mission(client):
     with client.websocket_connect("/ws/live") as ws:
         hello = json.loads(ws.receive_text())

@@ -35,7 +35,7 @@ PYTEST_ARGS ?=
 test: $(STAMP) agent
 	@a=0; b=0; \
 	echo "== make test, pass 1 of 2: tests not marked serial, on $(TEST_WORKERS) pytest-xdist workers"; \
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not serial" $(PYTEST_ARGS) || a=$$?; \
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder -m "not serial" $(PYTEST_ARGS) || a=$$?; \
 	echo "== make test, pass 2 of 2: the tests marked serial (real-time windows), alone"; \
 	$(BIN)/python -m pytest -q -m serial $(PYTEST_ARGS) || b=$$?; \
 	echo "make test: parallel pass exit $$a, serial pass exit $$b"; \

@@ -50,6 +50,24 @@ _SHARED_GROUPS = {"test_real_robot": "test_agent",
                   "test_dashboard_browser": "realtime-missions", "test_dashboard_dynamic": "realtime-missions"}
 
 
+#: about how long each xdist group takes (s, measured with ``--durations=0`` in a parallel pass on
+#: the shared 2-core machine; only the ranking matters). xdist hands out whole groups in the
+#: order they come (make test passes ``--no-loadscope-reorder``: by default xdist would sort
+#: the groups by their number of tests, which sent the few-test, minute-long real-time groups
+#: last and left two workers idle while the third ran them): the longest go first, the short
+#: ones fill in at the end.
+_GROUP_SECONDS = {
+    "realtime-missions": 220, "test_optimal": 80, "test_offline_dynamic": 71, "test_arbitration": 62,
+    "test_strict_input_cli": 60, "test_security": 48, "test_agent": 35, "test_sim_world": 30,
+    "test_service_unit": 28, "test_recording": 28, "test_service_khepera4": 26, "test_planning_service": 22,
+    "test_reliability_restart": 21, "test_security_tls": 20, "test_tracking": 20, "test_service_restart": 20,
+    "test_cli": 18, "test_calibrate": 17, "test_odometry_trust": 16, "test_planning_bounds": 14,
+    "test_perception": 10, "test_layering": 8, "test_launch": 8,
+}
+#: the weight of a group missing from _GROUP_SECONDS, a test (s)
+_SECONDS_A_TEST = 0.2
+
+
 def _in_xdist(config) -> bool:
     return hasattr(config, "workerinput") or bool(getattr(config.option, "numprocesses", None))
 
@@ -64,10 +82,23 @@ def pytest_collection_modifyitems(config, items):
     if serial:
         config.hook.pytest_deselected(items=serial)
         items[:] = kept
+    groups = {}
     for item in items:
-        if item.get_closest_marker("xdist_group") is None:
+        marker = item.get_closest_marker("xdist_group")
+        if marker is None:
             module = item.module.__name__.rsplit(".", 1)[-1] if item.module else item.nodeid.split("::")[0]
-            item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(module, module)))
+            group = _SHARED_GROUPS.get(module, module)
+            item.add_marker(pytest.mark.xdist_group(group))
+        else:
+            group = marker.args[0] if marker.args else marker.kwargs.get("name", "default")
+        groups[item.nodeid] = group
+    # the longest groups first (a stable sort: the order within a group, and so each module's
+    # tests and its module-scoped fixtures, stays as collected)
+    counts = {}
+    for g in groups.values():
+        counts[g] = counts.get(g, 0) + 1
+    weight = {g: _GROUP_SECONDS.get(g, _SECONDS_A_TEST * n) for g, n in counts.items()}
+    items.sort(key=lambda item: -weight[groups[item.nodeid]])
 
 
 def pytest_terminal_summary(terminalreporter, config):

@@ -4,7 +4,9 @@ invalid values, then random fuzzing), sends them to the live service (sim_robot 
 and checks that no answer is a server error (``not_a_server_error``) and that every answer
 matches the schema declared for its status (``response_schema_conformance``).
 
-Bounded for CI: ``--max-examples`` per operation and a fixed seed. Nothing is excluded: the
+Bounded for CI: ``--max-examples`` per operation, 20 by default (881 requests in about 13 s;
+at 50, 1361 requests in 28 s: only the fuzzing phase grows with it, the examples and coverage
+phases make most of the requests; ``KHEPERA_SCHEMA_EXAMPLES=50`` for that deeper run), and a fixed seed. Nothing is excluded: the
 generated requests may start missions, stop the robot or move its pose; the test only asks that
 the service stays correct (and checks it still drives a mission afterwards). Not run: the
 stateful phase (the schema declares no links between operations; ids of existing missions and
@@ -33,7 +35,7 @@ from tests.support.stack import (
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150), pytest.mark.serial]  # a load generator
 
-MAX_EXAMPLES = 50
+MAX_EXAMPLES = int(os.environ.get("KHEPERA_SCHEMA_EXAMPLES", "20"))
 SEED = 5
 
 

@@ -19,7 +19,8 @@ overruns, stop latencies, deadman windows, publish rates, the soak), which must 
 CPU with other tests. Under xdist every test is put in the group of its module (one worker
 runs a whole module, so a module-scoped ``stack`` starts once), except the modules in
 ``_SHARED_GROUPS``: those that share a session fixture with side effects on the tree (the agent's
-build), and the heaviest real-time missions, which run one after another. Serial tests selected together with ``-n`` are not run there (a line in the summary says
+build), and the heaviest real-time missions, which run one after another. The groups go out
+longest first (``_GROUP_SECONDS``), so that no minute-long group starts last. Serial tests selected together with ``-n`` are not run there (a line in the summary says
 so): they run in the serial pass. Ports come from :func:`tests.support.ports.free_port`
 (distinct across the workers); temporary directories are per test (``tmp_path``).
 """
@@ -52,17 +53,17 @@ _SHARED_GROUPS = {"test_real_robot": "test_agent",
 
 #: about how long each xdist group takes (s, measured with ``--durations=0`` in a parallel pass on
 #: the shared 2-core machine; only the ranking matters). xdist hands out whole groups in the
-#: order they come (make test passes ``--no-loadscope-reorder``: by default xdist would sort
+#: order they come (``--no-loadscope-reorder``, set by pytest_configure: by default xdist would sort
 #: the groups by their number of tests, which sent the few-test, minute-long real-time groups
 #: last and left two workers idle while the third ran them): the longest go first, the short
 #: ones fill in at the end.
 _GROUP_SECONDS = {
-    "realtime-missions": 220, "test_optimal": 80, "test_offline_dynamic": 71, "test_arbitration": 62,
-    "test_strict_input_cli": 60, "test_security": 48, "test_agent": 35, "test_sim_world": 30,
-    "test_service_unit": 28, "test_recording": 28, "test_service_khepera4": 26, "test_planning_service": 22,
-    "test_reliability_restart": 21, "test_security_tls": 20, "test_tracking": 20, "test_service_restart": 20,
-    "test_cli": 18, "test_calibrate": 17, "test_odometry_trust": 16, "test_planning_bounds": 14,
-    "test_perception": 10, "test_layering": 8, "test_launch": 8,
+    "realtime-missions": 196, "test_optimal": 81, "test_offline_dynamic": 54, "test_arbitration": 42,
+    "test_service_unit": 37, "test_security_tls": 34, "test_security": 32, "test_agent": 30,
+    "test_planning_service": 28, "test_service_khepera4": 27, "test_recording": 25, "test_service_restart": 24,
+    "test_strict_input_cli": 22, "test_calibrate": 19, "test_reliability_restart": 17,
+    "test_strict_input_service": 16, "test_sim_world": 15, "test_sim_robot": 13, "test_cli": 13,
+    "test_planning_bounds": 13, "test_domain": 11, "test_tracking": 9, "test_odometry_trust": 8,
 }
 #: the weight of a group missing from _GROUP_SECONDS, a test (s)
 _SECONDS_A_TEST = 0.2
@@ -70,6 +71,13 @@ _SECONDS_A_TEST = 0.2
 
 def _in_xdist(config) -> bool:
     return hasattr(config, "workerinput") or bool(getattr(config.option, "numprocesses", None))
+
+
+def pytest_configure(config):
+    # the order of the groups is ours (longest first, pytest_collection_modifyitems below), also
+    # for a `pytest -n N --dist loadgroup` typed by hand
+    if _in_xdist(config):
+        config.option.loadscopereorder = False
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist's own hook, which reads the xdist_group marks

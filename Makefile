@@ -31,13 +31,16 @@ agent:
 # (one worker per test module), then the serial ones (real-time windows) alone; extra pytest
 # options in PYTEST_ARGS (e.g. make test PYTEST_ARGS=--durations=20)
 TEST_WORKERS ?= 3
+# schemathesis's pytest plugin is unused (test_reliability_schema.py runs its CLI) and costs about a
+# second of start-up in each pytest process (five in make test)
+TEST_PLUGINS := -p no:schemathesis
 PYTEST_ARGS ?=
 test: $(STAMP) agent
 	@a=0; b=0; \
 	echo "== make test, pass 1 of 2: tests not marked serial, on $(TEST_WORKERS) pytest-xdist workers"; \
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder -m "not serial" $(PYTEST_ARGS) || a=$$?; \
+	$(BIN)/python -m pytest -q $(TEST_PLUGINS) -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder -m "not serial" $(PYTEST_ARGS) || a=$$?; \
 	echo "== make test, pass 2 of 2: the tests marked serial (real-time windows), alone"; \
-	$(BIN)/python -m pytest -q -m serial $(PYTEST_ARGS) || b=$$?; \
+	$(BIN)/python -m pytest -q $(TEST_PLUGINS) -m serial $(PYTEST_ARGS) || b=$$?; \
 	echo "make test: parallel pass exit $$a, serial pass exit $$b"; \
 	[ $$a -eq 0 ] && [ $$b -eq 0 ]
 

@@ -64,9 +64,15 @@ def test_cancel_and_emergency_stop_halt_the_wheels_within_200_ms(stack, how):
     print(f"\n{how}: wheels still {1e3 * latency:.0f} ms after the HTTP response "
           f"({1e3 * (t_still - t_req):.0f} ms after the request; HTTP round trip {1e3 * (t_resp - t_req):.0f} ms)")
     assert latency < 0.2
-    # no further motion commands after the stop
+    # no further motion commands after the stop: judged by arrival order (one Zenoh session
+    # delivers in publication order), from the zero command on: a command published before the
+    # zero one (so before the reply) may reach this subscriber after the reply on a loaded machine
+    # (it did once, in make test's serial pass at load 6 from other jobs); one published after it
+    # cannot arrive before it
     time.sleep(0.3)
-    assert all(d["vl"] == 0.0 and d["vr"] == 0.0 for t, _, d in cmds.samples if t > t_resp)
+    after_zero = [d for t, _, d in cmds.samples if t >= t_req]
+    after_zero = after_zero[next(i for i, d in enumerate(after_zero) if d is zero):]
+    assert all(d["vl"] == 0.0 and d["vr"] == 0.0 for d in after_zero), [d for d in after_zero if d["vl"] or d["vr"]][:3]
     assert states.wait_until(lambda d: d.get("id") == mid and d["state"] == expected[0], 2.0, since=t_req)
     assert stack.client.get(f"/missions/{mid}").json()["state"] == expected[0]
 

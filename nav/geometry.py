@@ -288,10 +288,13 @@ def first_hit(world: Map, a: Point, b: Point, radius: float) -> int | None:
     ax, ay = a
     dx, dy = b[0] - a[0], b[1] - a[1]
     L2 = dx * dx + dy * dy
-    for i in world.candidates(line, radius):
+    cand = np.asarray(world.candidates(line, radius), dtype=np.intp)
+    if len(cand) == 0:
+        return None
+    # the obstacles the disk comes within 0 of (one vectorised distance call)
+    near = cand[world.distances(cand, line) < radius]
+    for i in near:
         i = int(i)
-        if world.obstacle_distance(i, line) >= radius:
-            continue
         ob = world.obstacles[i]
         if isinstance(ob, CircleObstacle):
             R = ob.radius + radius

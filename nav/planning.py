@@ -34,6 +34,11 @@ Point = tuple[float, float]
 POLYLINE_STEP_MM = 5.0
 #: share of the time budget ``auto`` gives its paper strategy before the exact planner
 AUTO_FIRST_SHARE = 0.25
+#: the most turning points ``auto``'s paper strategy may place before it gives up (``no_progress``)
+#: and the exact planner answers: a greedy loop that wraps a large block vertex by vertex (a wall
+#: with sensed things beside it) took up to ~140 turning points and 15 ms to fail; the paths it
+#: does find have a handful (at most 17 over the dynamic-worlds bench's replannings)
+AUTO_FIRST_MAX_TURNS = 32
 #: tolerance (mm) of the margin check: a path keeping margin - 1e-6 mm is ``ok``
 MARGIN_TOL_MM = 1e-6
 
@@ -195,14 +200,16 @@ PLANNERS = ("auto", *_REGISTRY)
 
 
 def make_planner(name: str, world: Map, robot: Robot = KHEPERA_IV, margin_mm: float = 10.0,
-                 budget: Budget | None = None) -> Planner:
-    """Instantiate a planner by name (``auto`` is not a planner class: use :func:`plan`)."""
+                 budget: Budget | None = None, **options) -> Planner:
+    """Instantiate a planner by name (``auto`` is not a planner class: use :func:`plan`);
+    ``options``: the planner class's own keyword parameters (e.g. ``max_turning_points``)."""
     import importlib
 
     if name not in _REGISTRY:
         raise UnknownPlanner(f"unknown planner {name!r}; known: {', '.join(PLANNERS)}")
     module, cls = _REGISTRY[name].split(":")
-    return getattr(importlib.import_module(module), cls)(world, robot=robot, margin_mm=margin_mm, budget=budget)
+    return getattr(importlib.import_module(module), cls)(world, robot=robot, margin_mm=margin_mm, budget=budget,
+                                                                     **options)
 
 
 def is_simple(world: Map, start: Point, goal: Point, robot: Robot = KHEPERA_IV) -> bool:
@@ -276,7 +283,8 @@ def plan(
     ``auto`` runs the paper's strategy that fits the map (turning point when simple, free
     segments otherwise) and falls back to the exact planner when that strategy fails or is
     unsafe (collides or breaks the margin), so it finds a path whenever one exists within the
-    budget. Raises :class:`UnknownPlanner` for a bad name; every planning failure becomes a
+    budget. The paper strategy gets a quarter of the budget's time and at most
+    :data:`AUTO_FIRST_MAX_TURNS` turning points. Raises :class:`UnknownPlanner` for a bad name; every planning failure becomes a
     ``no_path`` result with its ``reason`` (``too_complex`` past the ``budget``'s time or
     memory, ``canceled`` when it was canceled).
     """
@@ -294,7 +302,8 @@ def plan(
         first = "turning_point" if is_simple(world, start, goal, robot) else "free_segments"
         # the paper strategy gets a quarter of the time: the exact planner keeps the rest
         res = _run(world, robot, first, start, goal, margin_mm, t0,
-                   budget.share(AUTO_FIRST_SHARE) if budget is not None else None)
+                   budget.share(AUTO_FIRST_SHARE) if budget is not None else None,
+                   max_turning_points=AUTO_FIRST_MAX_TURNS)
         if not res.ok and res.reason not in ("canceled",):
             res = _run(world, robot, "optimal", start, goal, margin_mm, t0, budget)
         return _relabel(res, "auto", t0)
@@ -302,8 +311,8 @@ def plan(
 
 
 def _run(world: Map, robot: Robot, name: str, start: Point, goal: Point, margin_mm: float, t0: float,
-         budget: Budget | None = None) -> PlanResult:
-    p = make_planner(name, world, robot, margin_mm, budget)
+         budget: Budget | None = None, **options) -> PlanResult:
+    p = make_planner(name, world, robot, margin_mm, budget, **options)
     try:
         raw = p.compute(start, goal)
         if budget is not None:

@@ -174,6 +174,10 @@ class Map:
         object.__setattr__(self, "tree", STRtree(geoms) if geoms else None)
         radii = np.array([ob.radius if isinstance(ob, CircleObstacle) else 0.0 for ob in self.obstacles])
         object.__setattr__(self, "_radii", radii)
+        # the geometries as an array, for one vectorised distance call over many obstacles
+        garr = np.empty(len(geoms), dtype=object)
+        garr[:] = geoms
+        object.__setattr__(self, "_geom_arr", garr)
         # per-map memo for planners' preprocessing (hulls, blocks, tangent graphs); the map is
         # immutable, so entries never go stale
         object.__setattr__(self, "cache", {})
@@ -299,14 +303,27 @@ class Map:
         """Smallest (distance - robot_radius) from ``geom`` (robot centre locus) to any obstacle,
         and the id of that obstacle. ``reach`` bounds the search (mm beyond the radius); when no
         obstacle lies within it, returns (inf, None)."""
-        best, best_id = math.inf, None
-        if self.obstacles:
-            idx = self.candidates(geom, robot_radius + reach) if reach < 1e9 else range(len(self.obstacles))
-            for i in idx:
-                d = self.obstacle_distance(int(i), geom) - robot_radius
-                if d < best:
-                    best, best_id = d, self.obstacles[int(i)].id
-        return best, best_id
+        if not self.obstacles:
+            return math.inf, None
+        idx = (np.asarray(self.candidates(geom, robot_radius + reach), dtype=np.intp) if reach < 1e9
+               else np.arange(len(self.obstacles)))
+        if len(idx) == 0:
+            return math.inf, None
+        # one vectorised call: the same figures as obstacle_distance, obstacle by obstacle
+        d = self.distances(idx, geom) - robot_radius
+        k = int(np.argmin(d))  # the first of equal minima, as a loop keeping the strict minimum
+        return float(d[k]), self.obstacles[int(idx[k])].id
+
+    def distances(self, idx: np.ndarray, geom) -> np.ndarray:
+        """:meth:`obstacle_distance` from ``geom`` to each obstacle of ``idx`` (an index array),
+        in one vectorised call (mm)."""
+        r = self._radii[idx]
+        d = shapely.distance(self._geom_arr[idx], geom) - r
+        if isinstance(geom, ShapelyPoint):
+            for k in np.flatnonzero((d == 0.0) & (r == 0.0)):
+                # inside a polygon: negative depth, distance to its boundary
+                d[k] = -float(shapely.distance(self._geom_arr[idx[k]].exterior, geom))
+        return d
 
     def bounds_clearance(self, pts: np.ndarray, robot_radius: float) -> float:
         """Smallest distance (mm) between the robot disk at points ``pts`` and the bounds' edges

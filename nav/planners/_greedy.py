@@ -25,7 +25,10 @@ Reading choices (documented in docs/algorithms.md):
   does not (a leg between two turning points cutting a corner of the group),
   :func:`nav.planning.plan` reports the path ``unsafe`` and ``auto`` falls back to the exact
   planner.
-- the loop stops after a bounded number of turning points with ``NoPath("no_progress")``.
+- the loop stops after a bounded number of turning points with ``NoPath("no_progress")``; a
+  caller may bound it tighter (``max_turning_points``: ``auto`` does, since it falls back to the
+  exact planner anyway and a greedy loop wrapping a large block vertex by vertex costs ~0.1 ms a
+  turning point).
 Units: mm.
 """
 
@@ -46,10 +49,17 @@ HULL_SAGITTA_FRACTION = 0.5
 
 
 class GreedyTangentPlanner(Planner):
-    """Base of the turning point and free segments planners; subclasses choose the group."""
+    """Base of the turning point and free segments planners; subclasses choose the group.
 
-    def __init__(self, *args, **kwargs):
+    ``max_turning_points`` (keyword, None: only the loop's own bound): give up with
+    ``NoPath("no_progress")`` once the path has this many turning points and the goal is still
+    not in sight."""
+
+    def __init__(self, *args, max_turning_points: int | None = None, **kwargs):
         super().__init__(*args, **kwargs)
+        if max_turning_points is not None and not (isinstance(max_turning_points, int) and max_turning_points >= 1):
+            raise ValueError(f"max_turning_points must be an int >= 1 or None, got {max_turning_points!r}")
+        self.max_turning_points = max_turning_points
         self.hull_sagitta_mm = max(HULL_SAGITTA_FRACTION * self.margin_mm, 0.5)
         self._hulls: dict[tuple[int, ...], np.ndarray] = self.world.cache.setdefault(
             ("greedy_hulls", self.hull_sagitta_mm), {}
@@ -92,6 +102,9 @@ class GreedyTangentPlanner(Planner):
             check(self.name)
             if hit is None:
                 break
+            if self.max_turning_points is not None and len(circles) >= self.max_turning_points:
+                raise NoPath(f"no free line of sight to the goal after {len(circles)} turning points "
+                             "(the most allowed)", reason="no_progress")
             group = self.group_of(hit)
             hull = self.hull(group)
             if last is not None and last[0] == group:

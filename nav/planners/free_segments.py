@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+import shapely
+
 from nav.geometry import representative_point, silhouette
 from nav.planners._greedy import GreedyTangentPlanner
 from nav.planners.base import FreeSegment
@@ -58,12 +61,18 @@ class FreeSegmentsPlanner(GreedyTangentPlanner):
 
             D_r = self.robot.diameter_mm
             check = self.budget.check
+            radii = w._radii
             for i in range(n):
                 check("free_segments (blocks)")
-                for j in w.candidates(w.geoms[i], D_r + (w.obstacles[i].radius if w.obstacles[i].kind == "circle" else 0.0)):
-                    j = int(j)
-                    if j > i and self.gap(i, j) < D_r:
-                        parent[find(i)] = find(j)
+                cand = np.asarray(w.candidates(w.geoms[i], D_r + radii[i]), dtype=np.intp)
+                cand = cand[cand > i]
+                if len(cand) == 0:
+                    continue
+                # S_P to every candidate at once (only S_P < D_r matters: the depth of an overlap
+                # is not needed, as gap() gives it)
+                gaps = shapely.distance(w.geoms[i], w._geom_arr[cand]) - radii[i] - radii[cand]
+                for j in cand[gaps < D_r]:
+                    parent[find(i)] = find(int(j))
             groups: dict[int, list[int]] = {}
             for i in range(n):
                 groups.setdefault(find(i), []).append(i)

@@ -63,22 +63,29 @@ class OptimalPlanner(Planner):
             R = Rc
         return m, s0, g0, R
 
+    def _clearance(self, p: Point, robot_radius: float) -> tuple[float, tuple[float, float]]:
+        """Clearance (mm) of the robot's disk at ``p`` and the way out, kept for this planner's
+        life (the margin and the grown radius ask it of the same start and goal again)."""
+        memo = self.__dict__.setdefault("_clearances", {})
+        key = (p[0], p[1], robot_radius)
+        found = memo.get(key)
+        if found is None:
+            if _is_tiny(self.world):
+                found = tiny_clearance(self.world, p, robot_radius)
+            else:
+                found = cache.geometry(self.world).clearance(p, robot_radius)
+            memo[key] = found
+        return found
+
     def _endpoint_clearance(self, start: Point, goal: Point) -> float:
         R_r = self.robot.radius_mm
-        if _is_tiny(self.world):
-            return min(tiny_clearance(self.world, p, R_r)[0] for p in (start, goal))
-        clearance = cache.geometry(self.world).clearance
-        return min(clearance(p, R_r)[0] for p in (start, goal))
+        return min(self._clearance(p, R_r)[0] for p in (start, goal))
 
     def _effective_margin(self, start: Point, goal: Point) -> tuple[float, Point, Point]:
         R_r = self.robot.radius_mm
         m_min = min_margin(R_r)
         m = max(self.margin_mm, m_min)
-        if _is_tiny(self.world):
-            def clearance(p, rr, w=self.world):
-                return tiny_clearance(w, p, rr)
-        else:
-            clearance = cache.geometry(self.world).clearance
+        clearance = self._clearance
         cs, us = clearance(start, R_r)
         if cs < -1e-9:
             raise StartInCollision(f"start ({start[0]:g}, {start[1]:g}) overlaps an obstacle by {-cs:.3g} mm")

@@ -49,6 +49,13 @@ class Replan:
     reason: str | None = None
     back_out: Segment | None = None
 
+    @property
+    def over_budget(self) -> bool:
+        """No path because the planning ran out of its time or memory budget (``too_complex``):
+        not a proof that none exists (:class:`~nav.mission.MissionRun` keeps its current path
+        and tries again)."""
+        return not self.ok and (self.reason or "").endswith(": too_complex")
+
 
 class Replanner:
     """Parameters at construction (mm, mm/s, mm/s^2, s).

@@ -270,6 +270,13 @@ class MissionRun:
         #: else it is planned again from the robot's pose (counted in ``replans_discarded``)
         self.replan_reentry_mm = 50.0
         self.replans_discarded = 0
+        #: a replanning that ran out of its budget (``too_complex``: no proof that no path exists)
+        #: keeps the current path -- the safety layer acts on it -- and the next fresh reading tries
+        #: again; only this many in a row, the next one waits as for no path. Counted in
+        #: ``replans_over_budget``
+        self.over_budget_retries = 2
+        self.replans_over_budget = 0
+        self._over_budget_run = 0
         self._ir_stamp: float | None = None
         self._us_stamp: float | None = None
         self._v_eff = 0.0
@@ -433,6 +440,15 @@ class MissionRun:
         submitted (s): the new reference, which starts where the robot was then, is entered at the
         robot's place on it (the robot drove on meanwhile) and the latency is the sensor sample to
         this tick."""
+        if (not r.ok and getattr(r, "over_budget", False) and not self.waiting
+                and self._over_budget_run < self.over_budget_retries):
+            # out of time, not out of ways: keep driving the current path (the safety layer slows or
+            # stops the robot before what it conflicts with) and plan again at the next fresh
+            # reading (min_interval_s later at the earliest)
+            self._over_budget_run += 1
+            self.replans_over_budget += 1
+            return
+        self._over_budget_run = 0
         if r.ok and r.reference is not None:
             self._done_before += self.reference.nearest_s(pose[0], pose[1], hint=self.progress_s)
             self.progress_s = 0.0

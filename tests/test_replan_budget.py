@@ -131,3 +131,23 @@ def test_a_replanning_over_its_budget_keeps_the_current_path_and_tries_again():
         if run.replans:
             break
     assert run.replans == 1 and not run.waiting and run._over_budget_run == 0
+
+
+def test_the_latency_of_a_replanning_after_an_over_budget_one_counts_from_the_first_trigger():
+    # a replanning that ran out of time answered nothing: the reaction to the first sample that
+    # asked for it is only complete when a later one gets a path, so the latency counts from it
+    run, clock = _run()
+    run.replanner.budget_s = 1e-9
+    _drive(run, clock, 30)
+    first = clock.monotonic()
+    _drive(run, clock, 1, seen_at=first)
+    assert run.replans == 0 and run.replans_over_budget == 1
+    run.replanner.budget_s = 2.0
+    for _ in range(40):
+        _drive(run, clock, 5, seen_at=clock.monotonic())
+        if run.replans:
+            break
+    assert run.replans == 1 and run.replan_latencies_ms
+    # the path came at a later reading (min_interval_s after the first try at the earliest): the
+    # latency spans both, not only the last reading's age plus its tick
+    assert run.replan_latencies_ms[-1] >= run.replanner.min_interval_s * 1e3

@@ -277,6 +277,8 @@ class MissionRun:
         self.over_budget_retries = 2
         self.replans_over_budget = 0
         self._over_budget_run = 0
+        #: the trigger of the first replanning of an over-budget run (the latency counts from it)
+        self._over_budget_trigger: float | None = None
         self._ir_stamp: float | None = None
         self._us_stamp: float | None = None
         self._v_eff = 0.0
@@ -447,8 +449,15 @@ class MissionRun:
             # reading (min_interval_s later at the earliest)
             self._over_budget_run += 1
             self.replans_over_budget += 1
+            if self._over_budget_trigger is None:
+                self._over_budget_trigger = trigger
             return
         self._over_budget_run = 0
+        if self._over_budget_trigger is not None:
+            # the replannings that ran out of time answered this sample first: the latency counts
+            # from it, not from the reading that finally got a path
+            trigger = min(trigger, self._over_budget_trigger)
+            self._over_budget_trigger = None
         if r.ok and r.reference is not None:
             self._done_before += self.reference.nearest_s(pose[0], pose[1], hint=self.progress_s)
             self.progress_s = 0.0

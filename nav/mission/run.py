@@ -809,7 +809,8 @@ class MissionRun:
         }
 
     def replan_latency_ms(self) -> dict | None:
-        """p50 / p99 / max (ms) of the replanning latencies so far (None before the first)."""
+        """p50 / p99 / max (ms) and count ``n`` of the replanning latencies so far (None before the
+        first), with the counts of discarded off-tick results and over-budget replannings."""
         lat = self.replan_latencies_ms
         if not lat:
             return None
@@ -818,7 +819,10 @@ class MissionRun:
         def pct(p: float) -> float:
             return round(q[min(len(q) - 1, max(0, math.ceil(p / 100.0 * len(q)) - 1))], 3)
 
-        return {"p50": pct(50), "p99": pct(99), "max": round(q[-1], 3), "n": len(q)}
+        return {"p50": pct(50), "p99": pct(99), "max": round(q[-1], 3), "n": len(q),
+                # off the tick: results the robot had driven away from (planned again, the latency
+                # kept from the first trigger); replannings that ran out of their budget
+                "discarded": self.replans_discarded, "over_budget": self.replans_over_budget}
 
     def summary(self) -> dict:
         """max / rms lateral error, max along-track error over the tracking phase (mm), and the

@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
                                 tmp, args.replan_in.split(",")[0]))
     print(f"## Control loop in the service, busy dynamic world vs static peer ({args.hz:g} Hz, "
           f"{args.speed:g} mm/s; {platform.processor() or platform.machine()}, {os.cpu_count()} cores)\n")
-    print("| run | replan in | mission | time (s) | replans | replan latency p50 / p99 (ms) | sensed clusters median / max "
+    print("| run | replan in | mission | time (s) | replans (discarded, over budget) | replan latency p50 / p99 (ms) | sensed clusters median / max "
           "(moving, median) | ticks | period p50 / p99 / max (ms) | work p50 / p99 / max (ms) | overruns | "
           "missed deadlines | load avg (1 min) start / end |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -227,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
         cl = r["clusters"]
         pm, wm = st["period_ms"] or {}, st["work_ms"] or {}
         print(f"| {r['name']} | {r['replan_in']} | {d['state']}{'/' + code if code else ''} | {res.get('time_s', float('nan')):.1f} | "
-              f"{res.get('replans', 0)} | {lat.get('p50', '-')} / {lat.get('p99', '-')} | "
+              f"{res.get('replans', 0)} ({lat.get('discarded', 0)}, {lat.get('over_budget', 0)}) | "
+              f"{lat.get('p50', '-')} / {lat.get('p99', '-')} | "
               f"{statistics.median(cl) if cl else 0:g} / {max(cl) if cl else 0} "
               f"({statistics.median(r['moving']) if cl else 0:g}) | {st['ticks']} | "
               f"{pm.get('p50', float('nan')):.2f} / {pm.get('p99', float('nan')):.2f} / {pm.get('max', float('nan')):.2f} | "

@@ -34,6 +34,15 @@ log = logging.getLogger(__name__)
 _S = MissionState
 
 
+
+def replan_budget_s(budget_ms: float | None, off_tick: bool) -> float:
+    """One replanning's time budget (s): ``budget_ms`` when set, else 40 ms off the control tick
+    (a worker process or thread: the tick goes on with the current path meanwhile) and 12 ms in
+    the tick (it must fit in a 20 ms period with the rest of the tick)."""
+    if budget_ms is not None:
+        return float(budget_ms) / 1e3
+    return 0.040 if off_tick else 0.012
+
 class MissionWorker:
     """Plans, starts and finishes missions in one background thread."""
 
@@ -148,6 +157,9 @@ class MissionWorker:
             if self.closing:
                 recs.fail_locked(rec, "interrupted", "the service shut down before the mission started")
                 return
+            parts = dynamic_parts(world, goal, planner, self.robot, margin, speed, s.accel_mm_s2, tolerance)
+            if parts.replanner is not None:
+                parts.replanner.budget_s = replan_budget_s(s.replan_budget_ms, self.loop.replan_executor is not None)
             run = MissionRun(
                 mid, reference, mission_controller(controller_name, speed, self.robot, s.normalise_gains),
                 goal, goal_theta,
@@ -158,7 +170,7 @@ class MissionWorker:
                 robot=self.robot, world=world, clock=self.loop.clock, back_out=move,
                 # dynamic worlds: perception, replanning, the safety monitor, waiting / blocked
                 block_timeout_s=block_timeout_s, replan_executor=self.loop.replan_executor,
-                **dynamic_parts(world, goal, planner, self.robot, margin, speed, s.accel_mm_s2, tolerance).kwargs(),
+                **parts.kwargs(),
             )
             rec.state = _S.RUNNING
             rec.started_at = time.time()

@@ -162,6 +162,9 @@ class Settings(BaseSettings):
     replan_in: Literal["process", "thread", "tick"] = Field(
         "process", description="where replannings around sensed obstacles run: a worker process (default: "
         "off the control tick, no GIL shared with it), a thread of the service, or in the control tick")
+    replan_budget_ms: float | None = Field(
+        None, gt=0, le=1000, description="time budget of one replanning (ms); default 40 off the control tick "
+        "(process, thread: the tick goes on meanwhile), 12 in the tick (it must fit in a 20 ms period)")
 
     # -- map limits ------------------------------------------------------------------------
     # what the planners answer within 2 s and 300 MB on a 2-core machine (bench/bench_limits.py,
@@ -392,6 +395,8 @@ _FLAGS: list[tuple[str, str, dict]] = [
                                 "help": "leave Python's garbage collection automatic (default: between control ticks)"}),
     ("--replan-in", "replan_in", {"choices": ("process", "thread", "tick"),
                                   "help": "where replannings run: process (default), thread, tick"}),
+    ("--replan-budget-ms", "replan_budget_ms", {"type": float, "metavar": "MS",
+                                                "help": "one replanning's time budget (40 off the tick, 12 in it)"}),
     ("--trace-hz", "trace_hz", {"type": float, "metavar": "HZ", "help": "stored trace rate (10)"}),
     ("--state-hz", "state_hz", {"type": float, "metavar": "HZ", "help": "mission/state rate while running (5)"}),
     ("--max-obstacles", "max_obstacles", {"type": int, "metavar": "N", "help": "map limit (2000)"}),

@@ -91,13 +91,23 @@ def test_settings_flags_win_over_environment(monkeypatch, tmp_path):
 
 
 @pytest.mark.parametrize("argv", [["--control-hz", "500"], ["--control-hz", "0"], ["--hal", "nope"],
-                                  ["--prefix", "a/*"], ["--port", "x"], ["--initial-pose", "1,2,3,4"]])
+                                  ["--prefix", "a/*"], ["--port", "x"], ["--initial-pose", "1,2,3,4"],
+                                  ["--replan-budget-ms", "0"], ["--replan-budget-ms", "5000"]])
 def test_settings_bad_flags_exit_2_with_one_line(argv, capsys):
     with pytest.raises(SystemExit) as e:
         parse_settings(argv)
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "error" in err
+
+
+def test_the_replanning_budget_is_longer_off_the_tick_unless_set():
+    from service.mission_worker import replan_budget_s
+    assert parse_settings([]).replan_budget_ms is None
+    assert replan_budget_s(None, off_tick=True) == pytest.approx(0.040)
+    assert replan_budget_s(None, off_tick=False) == pytest.approx(0.012)
+    s = parse_settings(["--replan-budget-ms", "25"])
+    assert replan_budget_s(s.replan_budget_ms, off_tick=True) == pytest.approx(0.025)
 
 
 # -- the API on a kinematic robot ----------------------------------------------------------------------

@@ -416,3 +416,76 @@ def test_a_cluster_over_the_robot_is_planned_around_on_its_far_side():
     r = rp.replan((0.0, 0.0, 0.0), [ob])
     assert r.ok and r.reference is not None
     assert abs(r.reference.sample(r.reference.duration_s * 0.3).y) > 50.0  # around it, not through
+
+
+# -- the static hypothesis (static things get no velocity, movers do) ----------------------------
+def _sim_world(obstacles, movers=()):
+    from sim_robot.world import World
+
+    return World.from_dict({"name": "t", "bounds": {"xmin": -1000, "ymin": -1500, "xmax": 5000, "ymax": 1500},
+                            "obstacles": list(obstacles), "movers": list(movers)})
+
+
+def _drive_past(p: Perception, sim, t0: float, t1: float, path):
+    """Feed ``p`` the simulator's IR and ultrasonic readings at 10 Hz, the robot placed along
+    ``path(t)`` -> pose (teleported: the readings are the simulator's own sensor model)."""
+    k = 0
+    while t0 + 0.1 * k <= t1 + 1e-9:
+        t = t0 + 0.1 * k
+        sim.advance_to(t)
+        pose = path(t)
+        sim.set_pose(*pose)
+        p.add_pose(t, pose)
+        p.add_proximity(t, sim.proximity())
+        p.add_ultrasonic(t, sim.ultrasonic())
+        p.update(t)
+        k += 1
+
+
+def test_a_static_box_passed_by_a_moving_robot_gets_no_velocity():
+    """Each reading of a robot driving past a box sees another part of its surface (the echo is
+    the nearest point in a 30-degree cone, placed on the axis): the points' centre drifts. The old
+    filter made a mover of it (100-300 mm/s); the returns stay consistent with a static thing
+    (nothing where an earlier beam saw free space), so no velocity."""
+    from sim_robot.sim import Simulator
+
+    box = {"id": "box", "kind": "polygon", "points": [[1500, 150], [1800, 150], [1800, 400], [1500, 400]]}
+    for y0, seed in ((0.0, 1), (-100.0, 2), (60.0, 3)):
+        sim = Simulator(pose=(0.0, y0, 0.0), world=_sim_world([box]), noise_seed=seed, deadman_s=None)
+        p = Perception()
+        worst = 0.0
+        for k in range(40):  # 200 mm/s along x for 4 s, then a turn on the spot
+            _drive_past(p, sim, 0.1 * k, 0.1 * k, lambda t: (200.0 * t, y0, 0.0))
+            for ob in p.obstacles():
+                if ob.velocity is not None:
+                    worst = max(worst, math.hypot(*ob.velocity))
+        _drive_past(p, sim, 4.0, 6.0, lambda t: (800.0, y0, 0.8 * (t - 4.0)))
+        for ob in p.obstacles():
+            if ob.velocity is not None:
+                worst = max(worst, math.hypot(*ob.velocity))
+        assert len(p) >= 1 and worst == 0.0, (y0, worst, p.obstacles())
+
+
+def test_a_disk_mover_gets_its_velocity_within_two_seconds():
+    """A person (disk, 150 mm) walking at 100 mm/s toward a robot standing still, and one walking
+    toward a robot driving at it: a velocity pointing the right way within 2 s of the first return
+    (the place it was first seen is then inside a beam's free space)."""
+    from sim_robot.sim import Simulator
+
+    cases = (((0.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0)), ((0.0, 0.0, 0.0), lambda t: (100.0 * t, 0.0, 0.0)))
+    for pose0, path in cases:
+        mover = {"id": "p", "radius": 150.0, "path": [[1700.0, 0.0], [-500.0, 0.0]], "speed_mm_s": 100.0,
+                 "mode": "once", "start_delay_s": 0.0}
+        sim = Simulator(pose=pose0, world=_sim_world([], [mover]), noise_seed=4, deadman_s=None)
+        p = Perception()
+        first = got = None
+        for k in range(40):
+            t = 0.1 * k
+            _drive_past(p, sim, t, t, path)
+            obs = p.obstacles()
+            if obs and first is None:
+                first = t
+            if any(o.velocity is not None and o.velocity[0] < -50.0 for o in obs):
+                got = t
+                break
+        assert first is not None and got is not None and got - first <= 2.0, (first, got)

@@ -75,7 +75,8 @@ class Replanner:
     ``window_factor``/``window_slack_mm``/``window_pad_mm``: the replanning plans first around the
     sensed circles within an ellipse about the robot and the goal only, and around all of them
     when the path found is longer than the ellipse's bound (see :meth:`_window`; None: always
-    around all)."""
+    around all); ``far_hold_mm``/``far_hold_s``: a conflict only with static obstacles farther
+    than this from the robot's rim replans at most this often (see :meth:`urgent`)."""
 
     def __init__(
         self,
@@ -105,6 +106,8 @@ class Replanner:
         window_factor: float | None = 1.5,
         window_slack_mm: float = 1000.0,
         window_pad_mm: float = 5.0,
+        far_hold_mm: float = 700.0,
+        far_hold_s: float = 1.5,
     ) -> None:
         if not (budget_s > 0 and horizon_s >= 0 and sweep_step_s > 0 and check_step_mm > 0):
             raise ValueError("Replanner: budget_s, sweep_step_s, check_step_mm must be > 0 and horizon_s >= 0")
@@ -131,6 +134,10 @@ class Replanner:
         self.time_slack_s = float(time_slack_s)
         self.inside_tolerance_mm = float(inside_tolerance_mm)
         self.stuck_replan_s = float(stuck_replan_s)
+        if not (far_hold_mm >= 0.0 and far_hold_s >= 0.0):
+            raise ValueError("Replanner: far_hold_mm and far_hold_s must be >= 0")
+        self.far_hold_mm = float(far_hold_mm)
+        self.far_hold_s = float(far_hold_s)
         if window_factor is not None and not (window_factor >= 1.0 and window_slack_mm >= 0.0 and window_pad_mm >= 0.0):
             raise ValueError("Replanner: window_factor must be >= 1, window_slack_mm and window_pad_mm >= 0")
         self.window_factor = None if window_factor is None else float(window_factor)
@@ -237,6 +244,20 @@ class Replanner:
             if float(d.min()) < need:
                 out.append(ob)
         return out
+
+    def urgent(self, hits: Sequence[SensedObstacle], pose) -> bool:
+        """A conflict that must be answered now: some obstacle of ``hits`` moves, or its circle
+        is within ``far_hold_mm`` of the robot's rim at ``pose``. The others (static and farther:
+        a cluster still growing as more of it is seen, seconds away at the cruise speed) are
+        answered at most every ``far_hold_s`` (hysteresis: each growth of a far cluster used to
+        flip the path from side to side)."""
+        R = self.robot.radius_mm
+        for ob in hits:
+            if ob.velocity is not None:
+                return True
+            if math.hypot(ob.center[0] - pose[0], ob.center[1] - pose[1]) - ob.radius - R < self.far_hold_mm:
+                return True
+        return False
 
     # -- planning ----------------------------------------------------------------------------------
     def circles(self, sensed: Sequence[SensedObstacle], start: tuple[float, float]) -> list[CircleObstacle]:

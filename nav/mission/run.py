@@ -397,7 +397,9 @@ class MissionRun:
             # the safety layer has held the robot for a while on a path that looks valid: plan again
             # from where it stands (a way round, or a back-out move; no path: wait)
             self._try_replan(now, pose, sensed, stamp, 0.0)
-        elif hits:
+        elif hits and (rp.urgent(hits, pose) or now - self._last_try >= rp.far_hold_s):
+            # a far static conflict (a cluster still growing) waits for far_hold_s since the last
+            # replanning; a near or moving one is answered at once
             self._try_replan(now, pose, sensed, stamp, self._v_eff, hits)
 
     def _try_replan(self, now: float, pose, sensed, trigger: float, speed: float, hits=()) -> None:

@@ -93,6 +93,14 @@ class _Track:
     misses: int = 0
     radius: float = 0.0
     center: tuple[float, float] = (0.0, 0.0)
+    #: the returns' beams (stamp, origin x, origin y, axis, half width, range, min range) of the
+    #: last ``point_window_s``: the static hypothesis is tested against them
+    arcs: deque = field(default_factory=lambda: deque(maxlen=96))
+    #: stamp of the newest motion evidence (a return where the track's earlier beams saw free
+    #: space, or an earlier return inside a new beam's free space); -inf: none
+    moved_at: float = -math.inf
+    evidence: int = 0
+    ev_stamps: deque = field(default_factory=lambda: deque(maxlen=16))
 
 
 class Perception:
@@ -122,6 +130,14 @@ class Perception:
         beta: float = 0.05,
         min_speed_mm_s: float = 60.0,
         min_age_for_velocity_s: float = 0.8,
+        motion_hold_s: float = 1.0,
+        us_range_tol_mm: float = 30.0,
+        us_range_tol_rel: float = 0.06,
+        ir_range_tol_mm: float = 10.0,
+        beam_side_mm: float = 8.0,
+        arc_fraction: float = 1.0,
+        free_fraction: float = 1.0,
+        motion_evidence_min: int = 1,
         forget_misses: int = 3,
         static_timeout_s: float = 10.0,
         moving_timeout_s: float = 2.0,
@@ -153,6 +169,16 @@ class Perception:
         self.beta = float(beta)
         self.min_speed_mm_s = float(min_speed_mm_s)
         self.min_age_for_velocity_s = float(min_age_for_velocity_s)
+        self.motion_hold_s = float(motion_hold_s)
+        self.us_range_tol_mm = float(us_range_tol_mm)
+        self.us_range_tol_rel = float(us_range_tol_rel)
+        self.ir_range_tol_mm = float(ir_range_tol_mm)
+        self.beam_side_mm = float(beam_side_mm)
+        self.arc_fraction = float(arc_fraction)
+        self.free_fraction = float(free_fraction)
+        self.motion_evidence_min = int(motion_evidence_min)
+        #: updates that found motion evidence / that were consistent with a static thing
+        self.motion_evidence = 0
         self.forget_misses = int(forget_misses)
         self.static_timeout_s = float(static_timeout_s)
         self.moving_timeout_s = float(moving_timeout_s)
@@ -218,7 +244,7 @@ class Perception:
                 continue
             hit = v >= self.ir_min_value
             d = ir_distance_mm(v, self.ir_range_mm) if hit else self.ir_range_mm
-            beams.append((b, d, hit, 0.0, 0.0))
+            beams.append((b, d, hit, 0.0, 0.0, True))
         return self._beams(float(stamp), pose, beams)
 
     def add_ultrasonic(self, stamp: float, ranges_mm, pose=None) -> int:
@@ -229,8 +255,8 @@ class Perception:
             return 0
         beams = []
         for r, b in zip(ranges_mm, US_BEARINGS_RAD):
-            if r is None:
-                beams.append((b, self.us_use_max_mm, False, self.us_half_width_rad, self.us_min_mm))
+            if r is None:  # nothing, or a dropout: free space for forgetting, no evidence of motion
+                beams.append((b, self.us_use_max_mm, False, self.us_half_width_rad, self.us_min_mm, False))
                 continue
             try:
                 r = float(r)
@@ -239,9 +265,9 @@ class Perception:
             if not (math.isfinite(r) and self.us_min_mm <= r <= self.us_max_mm):
                 continue
             if r > self.us_use_max_mm:  # far echoes are too vague to place: free space up to there
-                beams.append((b, self.us_use_max_mm, False, self.us_half_width_rad, self.us_min_mm))
+                beams.append((b, self.us_use_max_mm, False, self.us_half_width_rad, self.us_min_mm, True))
             else:
-                beams.append((b, r, True, self.us_half_width_rad, self.us_min_mm))
+                beams.append((b, r, True, self.us_half_width_rad, self.us_min_mm, True))
         return self._beams(float(stamp), pose, beams)
 
     def _known(self, x: float, y: float) -> bool:
@@ -264,7 +290,7 @@ class Perception:
         R = self.robot.radius_mm
         points = []
         # the tracks' predicted centres at this stamp, once per reading (those within reach only)
-        reach = max((d for _, d, _, _, _ in beams), default=0.0) + R + self.max_radius_mm
+        reach = max((bm[1] for bm in beams), default=0.0) + R + self.max_radius_mm
         near = []
         for tr in self._tracks.values():
             if tr.last_seen >= stamp:
@@ -274,10 +300,13 @@ class Perception:
                 near.append((tr, cx, cy))
         if near:  # as arrays: each beam tests them all at once (numpy)
             near = (near, np.array([(c[1], c[2], c[0].radius) for c in near], dtype=float).T)
-        for b, d, hit, half, dmin in beams:
+        seen_free = []
+        for b, d, hit, half, dmin, sure in beams:
             a = th + b
             ca, sa = math.cos(a), math.sin(a)
             ox, oy = x + R * ca, y + R * sa
+            if sure:
+                seen_free.append((stamp, ox, oy, a, half, d, dmin))
             # free space along the beam: tracks whose centre lies inside it before the range
             if near:
                 self._free(near, ox, oy, a, half, dmin, d - (0.0 if not hit else self.pad_mm))
@@ -287,10 +316,26 @@ class Perception:
             if any(self._known(ox + d * math.cos(a + o), oy + d * math.sin(a + o)) for o in offs):
                 self.points_ignored_map += 1
                 continue
-            points.append((ox + d * ca, oy + d * sa))
+            points.append((ox + d * ca, oy + d * sa, (stamp, ox, oy, a, half, d, dmin)))
+        if near and seen_free:
+            self._seen_free(near[0], np.array(seen_free, dtype=float), stamp)
         if points:
             self._associate(stamp, points)
         return len(points)
+
+    def _seen_free(self, near, free: np.ndarray, stamp: float) -> None:
+        """Motion evidence for the tracks of ``near`` one of whose earlier returns this reading's
+        beams (``free``: their rows as in :meth:`_in_free`; no dropouts) now see through: the
+        place it was seen at is free (a thing that is still seen elsewhere moved)."""
+        for tr, _, _ in near:
+            old = [a for a in tr.arcs if a[0] < stamp]
+            if not old:
+                continue
+            old = np.array(old, dtype=float)
+            qx, qy = self._samples(old)
+            m = self._in_free(qx.ravel(), qy.ravel(), free).reshape(len(old), qx.shape[1], len(free))
+            if m.any(axis=2).all(axis=1).any():
+                self._evidence(tr, stamp)
 
     def _free(self, near, ox, oy, a, half, dmin, dmax) -> None:
         """A miss for each track of ``near`` ((tracks, array of their predicted centres and radii))
@@ -319,6 +364,8 @@ class Perception:
     def _velocity(self, tr: _Track) -> tuple[float, float] | None:
         if tr.last_seen - tr.first_seen < self.min_age_for_velocity_s:
             return None
+        if tr.last_seen - tr.moved_at > self.motion_hold_s:
+            return None  # no motion evidence lately: a static thing seen from another side
         if math.hypot(tr.vx, tr.vy) < self.min_speed_mm_s:
             return None
         return (tr.vx, tr.vy)
@@ -329,19 +376,20 @@ class Perception:
         tracks = list(self._tracks.values())
         if tracks:  # the tracks' predicted circles, once for all the points (numpy)
             pred = np.array([(*self._predict(tr, stamp), tr.radius) for tr in tracks], dtype=float)
-        for px, py in points:
+        for pt in points:
+            px, py = pt[0], pt[1]
             if tracks:
                 dist = np.hypot(px - pred[:, 0], py - pred[:, 1]) - pred[:, 2]
                 i = int(np.argmin(dist))
                 if dist[i] <= self.associate_mm:
-                    groups.setdefault(tracks[i].id, []).append((px, py))
+                    groups.setdefault(tracks[i].id, []).append(pt)
                     continue
             for g in fresh:  # points of this reading close together: one new track
                 if math.hypot(px - g[0][0], py - g[0][1]) <= 2 * self.associate_mm:
-                    g.append((px, py))
+                    g.append(pt)
                     break
             else:
-                fresh.append([(px, py)])
+                fresh.append([pt])
         for tid, pts in groups.items():
             self._update(self._tracks[tid], stamp, pts)
         for pts in fresh:
@@ -359,6 +407,12 @@ class Perception:
     def _update(self, tr: _Track, stamp: float, pts, new: bool = False) -> None:
         mx = sum(p[0] for p in pts) / len(pts)
         my = sum(p[1] for p in pts) / len(pts)
+        arcs = [p[2] for p in pts if len(p) > 2]
+        while tr.arcs and tr.arcs[0][0] < stamp - self.point_window_s:
+            tr.arcs.popleft()
+        if not new and arcs and tr.arcs and not self._static_consistent(tr, arcs, stamp):
+            self._evidence(tr, stamp)
+        tr.arcs.extend(arcs)
         if not new:
             dt = stamp - tr.t
             if dt > 0.0:
@@ -381,6 +435,59 @@ class Perception:
         self._fit(tr, stamp)
         if new or math.hypot(tr.center[0] - old_c[0], tr.center[1] - old_c[1]) > 30.0 or tr.radius - old_r > 30.0:
             self._bump(stamp)
+
+    def _evidence(self, tr: _Track, stamp: float) -> None:
+        tr.evidence += 1
+        self.motion_evidence += 1
+        tr.ev_stamps.append(stamp)
+        while tr.ev_stamps and tr.ev_stamps[0] < stamp - self.motion_hold_s:
+            tr.ev_stamps.popleft()
+        if len(tr.ev_stamps) >= self.motion_evidence_min:
+            tr.moved_at = max(tr.moved_at, stamp)
+
+    def _tol(self, d, half):
+        """How much nearer than its range (mm) a point must be for a beam to have seen it free."""
+        return np.where(half > 0.0, self.us_range_tol_mm + self.us_range_tol_rel * d, self.ir_range_tol_mm)
+
+    def _in_free(self, qx, qy, arcs: np.ndarray) -> np.ndarray:
+        """``[i, k]``: point i (arrays ``qx``, ``qy``) lies in the free space of beam k (rows of
+        ``arcs``: stamp, ox, oy, axis, half width, range, min range): within its cone (narrowed
+        to 90 %, at least ``beam_side_mm`` to either side of the axis), beyond its minimum range
+        and nearer than its range less the tolerance."""
+        _, ox, oy, a, half, d, dmin = (arcs[:, j][None, :] for j in range(7))
+        dx, dy = qx[:, None] - ox, qy[:, None] - oy
+        ca, sa = np.cos(a), np.sin(a)
+        along = dx * ca + dy * sa
+        side = np.abs(-dx * sa + dy * ca)
+        r = np.hypot(dx, dy)
+        return ((along > 0.0) & (r >= dmin) & (r <= d - self._tol(d, half))
+                & (side <= np.maximum(along * np.tan(self.free_fraction * half), self.beam_side_mm)))
+
+    def _samples(self, arcs: np.ndarray, k: int = 9) -> tuple[np.ndarray, np.ndarray]:
+        """Where each beam's return may be (``k`` points across 80 % of its cone at its range, one on
+        the axis for a ray; inside the free space's 90 % cone, else an arc's edges would always
+        escape it): arrays of shape (len(arcs), k)."""
+        f = np.linspace(-self.arc_fraction, self.arc_fraction, k)[None, :]
+        ang = arcs[:, 3:4] + arcs[:, 4:5] * f
+        return arcs[:, 1:2] + arcs[:, 5:6] * np.cos(ang), arcs[:, 2:3] + arcs[:, 5:6] * np.sin(ang)
+
+    def _static_consistent(self, tr: _Track, arcs, stamp: float) -> bool:
+        """Could the new returns (``arcs``) and the track's earlier ones come from one thing that
+        has not moved? A return says "something on this arc (the beam's cone at the range), and
+        nothing nearer in the cone". The static hypothesis fails when every place on a new arc is
+        inside an earlier beam's free space (the thing is where it was seen free), or every place
+        on an earlier arc is inside a new beam's free space (it was where it is now seen free)."""
+        old = np.array([a for a in tr.arcs if a[0] < stamp], dtype=float)
+        if len(old) == 0:
+            return True
+        new = np.array(arcs, dtype=float)
+        nx, ny = self._samples(new)
+        m = self._in_free(nx.ravel(), ny.ravel(), old).reshape(len(new), nx.shape[1], len(old))
+        if m.any(axis=2).all(axis=1).any():
+            return False
+        ox_, oy_ = self._samples(old)
+        m2 = self._in_free(ox_.ravel(), oy_.ravel(), new).reshape(len(old), ox_.shape[1], len(new))
+        return not m2.any(axis=2).all(axis=1).any()
 
     def _fit(self, tr: _Track, t: float) -> None:
         """The track's circle at time ``t``: around its recent points moved by its velocity."""

@@ -489,3 +489,44 @@ def test_a_disk_mover_gets_its_velocity_within_two_seconds():
                 got = t
                 break
         assert first is not None and got is not None and got - first <= 2.0, (first, got)
+
+
+def test_a_far_static_conflict_waits_for_the_hold_a_near_one_does_not():
+    """Replan hysteresis: a cluster far ahead that grows into the new path (more of the thing seen)
+    replans at most every ``far_hold_s``; the old rule replanned at each growth (0.1-0.3 s apart,
+    the path flipping from side to side). A conflict near the robot replans at once."""
+    clock = ManualClock()
+    known = Map.build([], Bounds(-500, -1500, 3500, 1500))
+    per = Perception(known)
+    rp = Replanner(known, (3000.0, 0.0), margin_mm=10.0, budget_s=1.0)
+    run = MissionRun("m", _line_ref(3000.0), mission_controller("smc", 200.0), (3000.0, 0.0), world=known,
+                     clock=clock, perception=per, replanner=rp)
+
+    def step(t, heading, front_mm):
+        clock.set(t)
+        pose = (0.0, 0.0, heading)
+        run.feed_ultrasonic(t - 0.01, [None, None, front_mm, None, None])
+        run.tick(RobotSample(pose, (0.0, 0.0), t - 0.01), t)
+
+    run.tick(RobotSample((0.0, 0.0, 0.0), (0.0, 0.0), 0.0), 0.0)
+    step(0.1, 0.0, 1200.0)  # a box 1270 mm ahead: on the path, replanned around
+    assert run.replans == 1
+
+    def aim(s_mm):  # a return on the new path, s_mm along it: (heading of the front beam, range)
+        x, y, _, _ = run.reference.pose_at_s(s_mm)
+        return math.atan2(y, x), math.hypot(x, y) - R
+
+    h, d = aim(1150.0)
+    assert d - 0.0 > rp.far_hold_mm + 100.0
+    step(0.2, h, d)  # the cluster grows into the new path, far ahead
+    assert run.replans == 1  # held
+    assert rp.conflicts(run.reference, 0.0, (0.0, 0.0, h), per.obstacles(0.2))  # though in conflict
+    for k in range(3, 16):
+        step(0.1 * k, h, d)
+    assert run.replans == 1
+    step(0.1 + rp.far_hold_s + 0.05, h, d)  # the hold is over: planned again
+    assert run.replans == 2
+    h, d = aim(420.0)  # now something on the new path 420 mm ahead: at once
+    assert d < rp.far_hold_mm
+    step(1.8, h, d)
+    assert run.replans == 3

@@ -20,8 +20,15 @@ Model (docs/perception.md):
   (the last ``point_window_s``, moved by the track's velocity to the current time), padded by
   ``pad_mm`` (a return marks the near surface of something that extends behind it).
 * **Velocity.** An alpha-beta filter on the centre of each update's points; reported (else
-  None) once the track is older than ``min_age_for_velocity_s`` and its speed exceeds
-  ``min_speed_mm_s``.
+  None) once the track is older than ``min_age_for_velocity_s``, its speed exceeds
+  ``min_speed_mm_s`` and it has *motion evidence* at most ``motion_hold_s`` older than its newest
+  return. The static hypothesis comes first (a robot passing a box sees another part of it each
+  reading: the centre drifts though nothing moves). Each return is kept with its beam: "something
+  on this arc, nothing nearer in the cone". Evidence: every place on a new return's arc lies in
+  the free space of an earlier beam of the track, or every place on an earlier return's arc lies
+  in the free space of a new beam (:meth:`Perception._static_consistent`,
+  :meth:`Perception._seen_free`; free space: in the cone, beyond its minimum range, nearer than
+  the range less ``us_range_tol_mm + us_range_tol_rel * d`` (IR: ``ir_range_tol_mm``)).
 * **Forgetting.** A beam that passes through a track's centre (free space up to its range or to
   the end of its interval) counts a miss; ``forget_misses`` misses in a row forget it. A track not
   seen for ``static_timeout_s`` (``moving_timeout_s`` when it moves) is forgotten too.

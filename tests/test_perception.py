@@ -492,13 +492,13 @@ def test_a_disk_mover_gets_its_velocity_within_two_seconds():
 
 
 def test_a_far_static_conflict_waits_for_the_hold_a_near_one_does_not():
-    """Replan hysteresis: a cluster far ahead that grows into the new path (more of the thing seen)
-    replans at most every ``far_hold_s``; the old rule replanned at each growth (0.1-0.3 s apart,
-    the path flipping from side to side). A conflict near the robot replans at once."""
+    """Replan hysteresis (``far_hold_s``, off by default): a cluster far ahead that grows into the
+    new path (more of the thing seen) replans at most every ``far_hold_s``; the old rule replanned
+    at each growth (0.1-0.3 s apart). A conflict near the robot replans at once."""
     clock = ManualClock()
     known = Map.build([], Bounds(-500, -1500, 3500, 1500))
     per = Perception(known)
-    rp = Replanner(known, (3000.0, 0.0), margin_mm=10.0, budget_s=1.0)
+    rp = Replanner(known, (3000.0, 0.0), margin_mm=10.0, budget_s=1.0, far_hold_s=1.5)
     run = MissionRun("m", _line_ref(3000.0), mission_controller("smc", 200.0), (3000.0, 0.0), world=known,
                      clock=clock, perception=per, replanner=rp)
 

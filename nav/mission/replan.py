@@ -76,7 +76,8 @@ class Replanner:
     sensed circles within an ellipse about the robot and the goal only, and around all of them
     when the path found is longer than the ellipse's bound (see :meth:`_window`; None: always
     around all); ``far_hold_mm``/``far_hold_s``: a conflict only with static obstacles farther
-    than this from the robot's rim replans at most this often (see :meth:`urgent`)."""
+    than this from the robot's rim replans at most this often (see :meth:`urgent`; 0 s, the
+    default: off -- measured worse on the bench worlds, docs/perception.md)."""
 
     def __init__(
         self,
@@ -107,7 +108,7 @@ class Replanner:
         window_slack_mm: float = 1000.0,
         window_pad_mm: float = 5.0,
         far_hold_mm: float = 700.0,
-        far_hold_s: float = 1.5,
+        far_hold_s: float = 0.0,
     ) -> None:
         if not (budget_s > 0 and horizon_s >= 0 and sweep_step_s > 0 and check_step_mm > 0):
             raise ValueError("Replanner: budget_s, sweep_step_s, check_step_mm must be > 0 and horizon_s >= 0")

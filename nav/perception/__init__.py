@@ -202,6 +202,7 @@ class Perception:
         #: bumped whenever a track takes new returns (the replan check runs on each)
         self.updates = 0
         self.points_ignored_map = 0
+        self._us_none = [False] * len(US_BEARINGS_RAD)  # the last ultrasonic reading's missing echoes
 
     # -- poses -------------------------------------------------------------------------------------
     def add_pose(self, stamp: float, pose) -> None:
@@ -261,9 +262,13 @@ class Perception:
         if pose is None or ranges_mm is None or len(ranges_mm) != len(US_BEARINGS_RAD):
             return 0
         beams = []
-        for r, b in zip(ranges_mm, US_BEARINGS_RAD):
-            if r is None:  # nothing, or a dropout: free space for forgetting, no evidence of motion
-                beams.append((b, self.us_use_max_mm, False, self.us_half_width_rad, self.us_min_mm, False))
+        prev = self._us_none
+        self._us_none = [r is None for r in ranges_mm]
+        for i, (r, b) in enumerate(zip(ranges_mm, US_BEARINGS_RAD)):
+            if r is None:
+                # nothing, or a dropout: free space for forgetting; evidence of motion only when the
+                # sensor's previous reading had no echo either (two dropouts in a row are rare)
+                beams.append((b, self.us_use_max_mm, False, self.us_half_width_rad, self.us_min_mm, prev[i]))
                 continue
             try:
                 r = float(r)

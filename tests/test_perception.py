@@ -444,15 +444,16 @@ def _drive_past(p: Perception, sim, t0: float, t1: float, path):
 
 def test_a_static_box_passed_by_a_moving_robot_gets_no_velocity():
     """Each reading of a robot driving past a box sees another part of its surface (the echo is
-    the nearest point in a 30-degree cone, placed on the axis): the points' centre drifts. The old
-    filter made a mover of it (100-300 mm/s); the returns stay consistent with a static thing
-    (nothing where an earlier beam saw free space), so no velocity."""
+    the nearest point in a 30-degree cone, placed on the axis): the points' centre drifts. The
+    filter alone (the default) makes a mover of it (100-300 mm/s); with ``static_hypothesis`` the
+    returns stay consistent with a static thing (nothing where an earlier beam saw free space), so
+    no velocity."""
     from sim_robot.sim import Simulator
 
     box = {"id": "box", "kind": "polygon", "points": [[1500, 150], [1800, 150], [1800, 400], [1500, 400]]}
     for y0, seed in ((0.0, 1), (-100.0, 2), (60.0, 3)):
         sim = Simulator(pose=(0.0, y0, 0.0), world=_sim_world([box]), noise_seed=seed, deadman_s=None)
-        p = Perception()
+        p = Perception(static_hypothesis=True)
         worst = 0.0
         for k in range(40):  # 200 mm/s along x for 4 s, then a turn on the spot
             _drive_past(p, sim, 0.1 * k, 0.1 * k, lambda t: (200.0 * t, y0, 0.0))
@@ -469,7 +470,7 @@ def test_a_static_box_passed_by_a_moving_robot_gets_no_velocity():
 def test_a_disk_mover_gets_its_velocity_within_two_seconds():
     """A person (disk, 150 mm) walking at 100 mm/s toward a robot standing still, and one walking
     toward a robot driving at it: a velocity pointing the right way within 2 s of the first return
-    (the place it was first seen is then inside a beam's free space)."""
+    (the place it was first seen is then inside a beam's free space), with ``static_hypothesis``."""
     from sim_robot.sim import Simulator
 
     cases = (((0.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0)), ((0.0, 0.0, 0.0), lambda t: (100.0 * t, 0.0, 0.0)))
@@ -477,7 +478,7 @@ def test_a_disk_mover_gets_its_velocity_within_two_seconds():
         mover = {"id": "p", "radius": 150.0, "path": [[1700.0, 0.0], [-500.0, 0.0]], "speed_mm_s": 100.0,
                  "mode": "once", "start_delay_s": 0.0}
         sim = Simulator(pose=pose0, world=_sim_world([], [mover]), noise_seed=4, deadman_s=None)
-        p = Perception()
+        p = Perception(static_hypothesis=True)
         first = got = None
         for k in range(40):
             t = 0.1 * k
@@ -497,7 +498,7 @@ def test_a_far_static_conflict_waits_for_the_hold_a_near_one_does_not():
     at each growth (0.1-0.3 s apart). A conflict near the robot replans at once."""
     clock = ManualClock()
     known = Map.build([], Bounds(-500, -1500, 3500, 1500))
-    per = Perception(known)
+    per = Perception(known, static_hypothesis=True)  # the cluster stays static (no false velocity)
     rp = Replanner(known, (3000.0, 0.0), margin_mm=10.0, budget_s=1.0, far_hold_s=1.5)
     run = MissionRun("m", _line_ref(3000.0), mission_controller("smc", 200.0), (3000.0, 0.0), world=known,
                      clock=clock, perception=per, replanner=rp)

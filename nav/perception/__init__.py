@@ -20,9 +20,10 @@ Model (docs/perception.md):
   (the last ``point_window_s``, moved by the track's velocity to the current time), padded by
   ``pad_mm`` (a return marks the near surface of something that extends behind it).
 * **Velocity.** An alpha-beta filter on the centre of each update's points; reported (else
-  None) once the track is older than ``min_age_for_velocity_s``, its speed exceeds
-  ``min_speed_mm_s`` and it has *motion evidence* at most ``motion_hold_s`` older than its newest
-  return. The static hypothesis comes first (a robot passing a box sees another part of it each
+  None) once the track is older than ``min_age_for_velocity_s`` and its speed exceeds
+  ``min_speed_mm_s``; with ``static_hypothesis`` (off by default: measured worse over the bench's
+  120 worlds, docs/perception.md) also only while it has *motion evidence* at most
+  ``motion_hold_s`` older than its newest return. The static hypothesis comes first (a robot passing a box sees another part of it each
   reading: the centre drifts though nothing moves). Each return is kept with its beam: "something
   on this arc, nothing nearer in the cone". Evidence: every place on a new return's arc lies in
   the free space of an earlier beam of the track, or every place on an earlier return's arc lies
@@ -137,6 +138,7 @@ class Perception:
         beta: float = 0.05,
         min_speed_mm_s: float = 60.0,
         min_age_for_velocity_s: float = 0.8,
+        static_hypothesis: bool = False,
         motion_hold_s: float = 1.0,
         us_range_tol_mm: float = 30.0,
         us_range_tol_rel: float = 0.06,
@@ -176,6 +178,9 @@ class Perception:
         self.beta = float(beta)
         self.min_speed_mm_s = float(min_speed_mm_s)
         self.min_age_for_velocity_s = float(min_age_for_velocity_s)
+        #: velocity only with motion evidence (the static hypothesis first); False: the filter's
+        #: velocity as it is (the behaviour before issue 12's second round)
+        self.static_hypothesis = bool(static_hypothesis)
         self.motion_hold_s = float(motion_hold_s)
         self.us_range_tol_mm = float(us_range_tol_mm)
         self.us_range_tol_rel = float(us_range_tol_rel)
@@ -329,7 +334,7 @@ class Perception:
                 self.points_ignored_map += 1
                 continue
             points.append((ox + d * ca, oy + d * sa, (stamp, ox, oy, a, half, d, dmin)))
-        if near and seen_free:
+        if near and seen_free and self.static_hypothesis:
             self._seen_free(near[0], np.array(seen_free, dtype=float), stamp)
         if points:
             self._associate(stamp, points)
@@ -376,7 +381,7 @@ class Perception:
     def _velocity(self, tr: _Track) -> tuple[float, float] | None:
         if tr.last_seen - tr.first_seen < self.min_age_for_velocity_s:
             return None
-        if tr.last_seen - tr.moved_at > self.motion_hold_s:
+        if self.static_hypothesis and tr.last_seen - tr.moved_at > self.motion_hold_s:
             return None  # no motion evidence lately: a static thing seen from another side
         if math.hypot(tr.vx, tr.vy) < self.min_speed_mm_s:
             return None
@@ -422,7 +427,7 @@ class Perception:
         arcs = [p[2] for p in pts if len(p) > 2]
         while tr.arcs and tr.arcs[0][0] < stamp - self.point_window_s:
             tr.arcs.popleft()
-        if not new and arcs and tr.arcs and not self._static_consistent(tr, arcs, stamp):
+        if not new and arcs and tr.arcs and self.static_hypothesis and not self._static_consistent(tr, arcs, stamp):
             self._evidence(tr, stamp)
         tr.arcs.extend(arcs)
         if not new:

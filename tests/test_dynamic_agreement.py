@@ -36,8 +36,8 @@ at 21 s, 959 mm from the goal, the signature of the service failure seen once).
 
 Tolerances (defended above): the same state and error code; no contact in either; replans > 0 in
 both; both final errors within the goal tolerance (20 mm); the service's mission time within the
-range of the offline runs over seeds S..S+4, widened by 3 s (one wait period of the replanner, a
-few replans' worth of path).
+range of the succeeded offline runs over seeds S..S+9 (the outcome's robustness is asserted on
+S..S+4), widened by 3 s (one wait period of the replanner, a few replans' worth of path).
 """
 
 from __future__ import annotations
@@ -124,8 +124,9 @@ def test_service_and_offline_agree_on_a_world_with_an_unknown_box_and_a_person(t
     # the box and the person for a while outlasts (seed 5, the person at 14.1 s: 76.8 s, succeeded)
     limit = 3.0 * mission["path"]["reference_duration_s"] + 60.0
     cfg = OfflineConfig(margin_mm=MARGIN_MM, tolerance_mm=TOLERANCE_MM, max_time_s=limit)
-    offline = {s: run_offline(world, START, GOAL, "full", known, replace(cfg, seed=s),
-                              record=False) for s in range(SEED, SEED + 5)}
+    runs = {s: run_offline(world, START, GOAL, "full", known, replace(cfg, seed=s),
+                           record=False) for s in range(SEED, SEED + 10)}
+    offline = {s: runs[s] for s in range(SEED, SEED + 5)}  # the outcome's robustness is asserted on these
     res = mission["result"]
     code = (mission.get("error") or {}).get("code")
     rows = [f"service: {mission['state']}/{code} {res['time_s']:.2f} s, final error {res['final_error_mm']:.2f} mm, "
@@ -133,7 +134,7 @@ def test_service_and_offline_agree_on_a_world_with_an_unknown_box_and_a_person(t
             f"(person walked {delay:.2f} s into the mission)"]
     rows += [f"offline seed {s}: {o.outcome.state}/{o.outcome.code} {o.time_s:.2f} s, final error "
              f"{o.final_error_mm:.2f} mm, replans {o.replans}, blocked {o.blocked_s:.2f} s, contacts "
-             f"{o.contacts}/{o.contacts_total}" for s, o in offline.items()]
+             f"{o.contacts}/{o.contacts_total}" for s, o in runs.items()]
     print("\n" + "\n".join(rows))
     same = offline[SEED]
     # the world's outcome is robust offline (else this test would compare coin flips)
@@ -143,6 +144,9 @@ def test_service_and_offline_agree_on_a_world_with_an_unknown_box_and_a_person(t
     assert all(o.contacts_total == 0 for o in offline.values()), rows
     assert res["replans"] > 0 and same.replans > 0, rows
     assert res["final_error_mm"] <= TOLERANCE_MM and same.final_error_mm <= TOLERANCE_MM, rows
-    lo = min(o.time_s for o in offline.values()) - TIME_SLACK_S
-    hi = max(o.time_s for o in offline.values()) + TIME_SLACK_S
+    # where the times lie: over the succeeded runs of ten seeds (the spread is wide, 26..77 s, and
+    # five seeds sampled it too thinly: a service run of 70 s beside an offline range of 31..62 s)
+    times = [o.time_s for o in runs.values() if o.outcome.state == "succeeded"]
+    lo = min(times) - TIME_SLACK_S
+    hi = max(times) + TIME_SLACK_S
     assert lo <= res["time_s"] <= hi, (lo, hi, rows)

@@ -185,6 +185,10 @@ class MissionRun:
         compute_clock=time.perf_counter,
         near_sensed_mm: float = 100.0,
         near_sensed_speed_mm_s: float = 80.0,
+        evade_start_mm_s: float = 60.0,
+        evade_speed_mm_s: float = 160.0,
+        evade_back_speed_mm_s: float = 100.0,
+        evade_max_mm: float = 300.0,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -237,6 +241,16 @@ class MissionRun:
         #: ``near_sensed_mm`` of a sensed obstacle ahead (see :meth:`_near_sensed_cap`)
         self.near_sensed_mm = float(near_sensed_mm)
         self.near_sensed_speed_mm_s = float(near_sensed_speed_mm_s)
+        #: evasion (see :meth:`_evade_step`): mm/s, mm, s
+        self.evade_start_mm_s = float(evade_start_mm_s)
+        self.evade_speed_mm_s = float(evade_speed_mm_s)
+        self.evade_back_speed_mm_s = float(evade_back_speed_mm_s)
+        self.evade_min_speed_mm_s = 80.0
+        self.evade_max_mm = float(evade_max_mm)
+        self.evade_min_s = 0.5
+        self.evade_linger_s = 0.3
+        self._evading: dict | None = None
+        self.evasions = 0
         self.backing = False
         self.replans = 0
         self.waiting = False
@@ -544,9 +558,17 @@ class MissionRun:
         if verdict.zone == "stop":
             self.safety_verdict = verdict
             return vl, vr, True
-        if abs(v) < sm.moving_mm_s and v != 0.0 and sm.approaching(now):
-            # turning on the spot with a creep of translation while something closes in: none
-            return vl, vr, True
+        # a creep (under ``moving_mm_s``, which the monitor lets pass as "still"), commanded or
+        # still rolling on the wheels, toward something in the stop zone, or while something
+        # closes in: no translation at all (a robot creeping at 1-4 mm/s while a person walks
+        # into it is driving into them)
+        for creep, turn in ((v, w), (vm, wm)):
+            if creep != 0.0 and abs(creep) < sm.moving_mm_s:
+                c = sm.creep_check(now, creep, turn)
+                if c.zone == "stop" or sm.approaching(now):
+                    if c.zone == "stop":
+                        self.safety_verdict = c
+                    return vl, vr, True
         limit = verdict.limit_mm_s
         cap = self._near_sensed_cap(now, v, pose)
         if cap < limit:
@@ -560,6 +582,80 @@ class MissionRun:
             v = math.copysign(limit, v)
             vl, vr = unicycle_to_wheels(v, w, L)
         return vl, vr, False
+
+    def _evade_step(self, now: float, pose, measured) -> tuple[float, float] | None:
+        """Get out of the way of something walking into a still (or slow, or turning) robot: the
+        wheel speeds (mm/s) of a straight move away from it, or None.
+
+        Starts when the robot translates slower than ``evade_start_mm_s`` and the IR ring sees a
+        return closing in by itself (:meth:`SafetyMonitor.threats`): forward when it comes from
+        behind, backward when from ahead, from the side whichever way is free (forward first);
+        only into a direction the safety layer finds free at the evasion speed (its stop zone
+        with the braking distance, the slowdown cap, the cap near sensed obstacles), at
+        ``evade_speed_mm_s`` (``evade_back_speed_mm_s`` reversing: only the IR ring sees back
+        there) or the closing speed plus 60 mm/s if more. Goes on while the thing keeps closing
+        (and at least ``evade_min_s``), at most ``evade_max_mm`` of driving, and ends at once
+        when the way ahead of the move is no longer free. Then the mission plans again from
+        where the robot stands (the reference waited meanwhile). The drive never moves toward
+        the threat itself: only a move that opens the gap to it is chosen."""
+        sm = self.safety
+        assert sm is not None
+        v_meas = float(measured[0])
+        ev = self._evading
+        threats = sm.threats(now)
+        if ev is None:
+            if not threats or abs(v_meas) > self.evade_start_mm_s or self.evade_max_mm <= 0.0:
+                return None
+            b, d, c = max(threats, key=lambda t: t[2] / max(t[1], 1.0))
+            cb = math.cos(b)
+            if cb < -0.35:
+                signs = (1.0,)
+            elif cb > 0.35:
+                signs = (-1.0,)
+            else:
+                signs = (1.0, -1.0)
+            for sgn in signs:
+                top = self.evade_speed_mm_s if sgn > 0 else self.evade_back_speed_mm_s
+                speed = min(top, max(c + 60.0, self.evade_min_speed_mm_s))
+                speed = self._evade_speed(now, pose, sgn, speed, v_meas)
+                if speed > 0.0:
+                    self._evading = ev = {"sign": sgn, "speed": speed, "since": now, "seen": now,
+                                          "odo": sm._odo, "why": f"{d:.0f} mm, closing at {c:.0f} mm/s"}
+                    self.evasions += 1
+                    break
+            if ev is None:
+                return None
+        sgn = ev["sign"]
+        if any(math.cos(b) * sgn < 0.35 for b, _, _ in threats):
+            ev["seen"] = now
+        speed = self._evade_speed(now, pose, sgn, ev["speed"], v_meas)
+        done = (speed <= 0.0 or sm._odo - ev["odo"] >= self.evade_max_mm
+                or (now - ev["since"] >= self.evade_min_s and now - ev["seen"] > self.evade_linger_s))
+        if done:
+            self._evading = None
+            self._after_evasion(now, pose)
+            return None
+        v = sgn * speed
+        return v, v
+
+    def _evade_speed(self, now: float, pose, sgn: float, speed: float, v_meas: float) -> float:
+        """The evasion's speed (mm/s) the safety layer allows straight ahead (``sgn`` 1) or back
+        (-1): 0 when the stop zone has something at that speed's braking distance."""
+        sm = self.safety
+        assert sm is not None
+        brake = max(abs(v_meas), speed)
+        verdict = sm.check(now, sgn * speed, 0.0, brake)
+        if verdict.zone == "stop":
+            return 0.0
+        speed = min(speed, verdict.limit_mm_s, self._near_sensed_cap(now, sgn * speed, pose))
+        return speed if speed >= sm.moving_mm_s else 0.0
+
+    def _after_evasion(self, now: float, pose) -> None:
+        """An evasion ended off the path: plan again from where the robot stands."""
+        if self.replanner is None or self.perception is None or self._pending is not None:
+            return
+        stamp = self._sensor_stamp if self._sensor_stamp is not None else now
+        self._try_replan(now, pose, self.perception.obstacles(now), stamp, 0.0)
 
     def _near_sensed_cap(self, now: float, v: float, pose) -> float:
         """A speed cap (mm/s) near what perception remembers: within ``near_sensed_mm`` of the rim
@@ -590,9 +686,12 @@ class MissionRun:
         if abs(0.5 * (ml + mr)) > 5.0:
             u = 0.5 * (mr - ml)
         else:
-            pl, pr = self.last.wheels
-            u0 = 0.5 * (pr - pl)
-            du = self.robot.max_accel_mm_s2 * max(dt, 0.0)
+            # a creep: ramp the turn from the wheels' own turn part (not the last command's, which
+            # they may be far from: both wheels then move toward it at the same rate and the creep
+            # goes on until one gets there), leaving room in the tick's acceleration to end the creep
+            creep = abs(0.5 * (ml + mr))
+            u0 = 0.5 * (mr - ml)
+            du = max(self.robot.max_accel_mm_s2 * max(dt, 0.0) - creep, 0.0)
             u = min(max(u_mm_s, u0 - du), u0 + du)
         return -u, u
 
@@ -627,8 +726,13 @@ class MissionRun:
             self.perception.update(now)
         held = False
         spin = False  # a safety stop: no translation, the controller's turn on the spot goes on
+        evade = None
+        if self.safety is not None:
+            self.safety.advance(now, float(sample.velocity[0]))
         if self.phase == "tracking":
             self._replan_step(now, pose)
+            if self.safety is not None:
+                evade = self._evade_step(now, pose, sample.velocity)
             ref, held = self._govern(now, dt, pose)
             cmd = self.controller.compute_command(pose, sample.velocity, ref)
             spin = held
@@ -641,6 +745,9 @@ class MissionRun:
             if spin and abs(ref.v) >= self.safety.moving_mm_s:
                 self._rate = 0.0  # a reference that translates waits for the robot
                 held = True
+        if evade is not None:
+            self._rate = 0.0
+            held = True
         gc = self.goal_checker
         blocked = self.phase == "tracking" and (self.waiting or held)
         self.backing = False
@@ -649,7 +756,9 @@ class MissionRun:
             # controller's turn (none while waiting), both wheels changing alike
             vl, vr = self._stop_turn(dt, 0.5 * (vr - vl) if spin else 0.0, wheels)
         if blocked:
-            if self.waiting and self._too_close(now, pose):
+            if evade is not None:
+                vl, vr = evade  # out of the way of something walking into the robot
+            elif self.waiting and self._too_close(now, pose):
                 vl = vr = -self.standoff_speed_mm_s
                 self.backing = True
             self.blocked_s += dt

@@ -85,6 +85,10 @@ class SafetyMonitor:
         approach_mm: float = 90.0,
         approach_min_mm_s: float = 30.0,
         approach_ttc_s: float = 0.6,
+        evade_mm: float = 110.0,
+        evade_min_mm_s: float = 15.0,
+        evade_ttc_s: float = 3.0,
+        evade_window_s: float = 0.35,
         enabled: bool = True,
     ) -> None:
         for name, v in (("stop_mm", stop_mm), ("slow_mm", slow_mm), ("decel_mm_s2", decel_mm_s2)):
@@ -112,9 +116,17 @@ class SafetyMonitor:
         self.approach_mm = float(approach_mm)
         self.approach_min_mm_s = float(approach_min_mm_s)
         self.approach_ttc_s = float(approach_ttc_s)
+        self.evade_mm = float(evade_mm)
+        self.evade_min_mm_s = float(evade_min_mm_s)
+        self.evade_ttc_s = float(evade_ttc_s)
+        self.evade_window_s = float(evade_window_s)
         self.enabled = bool(enabled)
         self._ir: tuple[float, tuple] | None = None
         self._ir_prev: tuple[float, tuple] | None = None
+        # the IR readings of the last ``evade_window_s`` with the distance driven at each (mm):
+        # (stamp, values, odometry distance along the heading, signed)
+        self._ir_hist: list[tuple[float, tuple, float]] = []
+        self._odo_signed = 0.0
         self._us: tuple[float, tuple] | None = None
         # per ultrasonic sensor: (stamp, range mm, odometry distance at the stamp) of its last close echo
         self._near: list[tuple[float, float, float] | None] = [None] * len(US_BEARINGS_RAD)
@@ -129,6 +141,9 @@ class SafetyMonitor:
             if self._ir is None or stamp > self._ir[0]:
                 self._ir_prev = self._ir
                 self._ir = (float(stamp), tuple(values))
+                self._ir_hist.append((float(stamp), tuple(values), self._odo_signed))
+                while self._ir_hist and self._ir_hist[0][0] < stamp - self.evade_window_s - 1e-9:
+                    self._ir_hist.pop(0)
             elif stamp == self._ir[0]:
                 self._ir = (float(stamp), tuple(values))
 
@@ -142,6 +157,42 @@ class SafetyMonitor:
             if isinstance(r, (int, float)) and math.isfinite(r) and r <= self.near_memory_mm:
                 self._near[k] = (float(stamp), float(r), self._odo)
 
+    def advance(self, now: float, v_mm_s: float) -> None:
+        """The distance driven up to ``now`` at ``v_mm_s`` (mm/s along the heading, the robot's
+        measured translation when the caller has it) since the last call."""
+        if self._odo_t is not None and now > self._odo_t:
+            self._odo += abs(v_mm_s) * (now - self._odo_t)
+            self._odo_signed += v_mm_s * (now - self._odo_t)
+        self._odo_t = now if self._odo_t is None else max(self._odo_t, now)
+
+    def threats(self, now: float) -> list[tuple[float, float, float]]:
+        """Things moving toward the robot, seen by the IR ring: (bearing rad, distance mm from
+        the sensor, closing speed mm/s of the thing itself) for each sensor whose return came
+        nearer over the last ``evade_window_s`` (the oldest and newest reading in it, both with
+        a return) at ``evade_min_mm_s`` or more once the robot's own translation toward it is
+        taken out (the distance driven between the readings times the cosine of the bearing),
+        now within ``evade_mm`` and reaching the sensor within ``evade_ttc_s``. The robot still,
+        this is something walking into it."""
+        h = self._ir_hist
+        if not self.enabled or len(h) < 2 or now - h[-1][0] > self.stale_s:
+            return []
+        (t0, v0s, o0), (t1, v1s, o1) = h[0], h[-1]
+        dt = t1 - t0
+        if not 0.0 < dt <= self.evade_window_s + 0.15:
+            return []
+        out = []
+        for v1, v0, b in zip(v1s, v0s, IR_BEARINGS_RAD):
+            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (v1, v0)):
+                continue
+            if v1 < self.ir_min_value or v0 < self.ir_min_value:
+                continue
+            d1 = ir_distance_mm(v1, self.ir_range_mm)
+            d0 = ir_distance_mm(v0, self.ir_range_mm)
+            c = (d0 - d1 - (o1 - o0) * math.cos(b)) / dt
+            if d1 <= self.evade_mm and c >= self.evade_min_mm_s and d1 <= c * self.evade_ttc_s:
+                out.append((b, d1, c))
+        return out
+
     # -- the verdict -------------------------------------------------------------------------------
     def check(self, now: float, v_mm_s: float, w_rad_s: float, brake_speed_mm_s: float | None = None) -> SafetyVerdict:
         """The verdict for driving at (``v_mm_s``, ``w_rad_s``) now (the commanded or reference
@@ -149,9 +200,7 @@ class SafetyMonitor:
         distance is computed for (default ``|v_mm_s|``; the command's speed may be far from what
         the wheels can reach before the next tick: a tracking controller catching up asks for
         more than the robot drives)."""
-        if self._odo_t is not None and now > self._odo_t:
-            self._odo += abs(v_mm_s) * (now - self._odo_t)
-        self._odo_t = now
+        self.advance(now, v_mm_s)
         if not self.enabled or abs(v_mm_s) < self.moving_mm_s:
             self.last = FREE
             return FREE
@@ -204,6 +253,17 @@ class SafetyMonitor:
         else:
             self.last = SafetyVerdict(math.inf, "free", nearest)
         return self.last
+
+    def creep_check(self, now: float, v_mm_s: float, w_rad_s: float = 0.0) -> SafetyVerdict:
+        """The verdict for a creep of translation (``0 < |v_mm_s| < moving_mm_s``, which
+        :meth:`check` treats as still): checked as the motion at ``moving_mm_s`` in its direction,
+        at rest (no braking distance): ``stop`` when a return lies in the stop zone that way."""
+        if not self.enabled or v_mm_s == 0.0:
+            return FREE
+        last, stops = self.last, self.stops
+        verdict = self.check(now, math.copysign(max(abs(v_mm_s), self.moving_mm_s), v_mm_s), w_rad_s, 0.0)
+        self.last, self.stops = last, stops
+        return verdict
 
     def approaching(self, now: float) -> list[tuple[float, float, float]]:
         """The IR returns closing in on the robot: (bearing rad, distance mm from the sensor,

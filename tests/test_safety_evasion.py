@@ -1,0 +1,155 @@
+"""The safety layer when something walks into the robot (issue 12's last robot-at-fault contact:
+seed 37 of bench/bench_dynamic.py, a robot turning on the spot with a creep of 1.3 mm/s of
+translation toward a person walking into it from behind). ManualClock unit tests on
+:class:`SafetyMonitor` / :class:`MissionRun`, and an offline run of that world. Units: mm, mm/s."""
+
+from __future__ import annotations
+
+import math
+
+from nav.clock import ManualClock
+from nav.mission import MissionRun, RobotSample, SafetyMonitor, mission_controller
+from nav.segments import Line
+from nav.tracking.reference import Reference
+
+DT = 0.02
+
+
+def _ring(back=0, front=0):
+    """The 8 IR values (ring order back-left, left, front-left, front, front-right, right,
+    back-right, back)."""
+    return [0, 0, 0, front, 0, 0, 0, back]
+
+
+def _turn_ref():
+    """A reference that starts with a turn on the spot (heading 0, the line goes north)."""
+    return Reference([Line((0.0, 0.0), (0.0, 2000.0))], cruise_speed_mm_s=200.0, start_point=(0.0, 0.0),
+                     heading=0.0)
+
+
+def _run(clock, ref=None, **kw):
+    ref = ref if ref is not None else _turn_ref()
+    end = ref.pose_at_s(ref.length_mm)
+    return MissionRun("m", ref, mission_controller("smc", 200.0), (end[0], end[1]), clock=clock,
+                      safety=SafetyMonitor(), **kw)
+
+
+def test_no_creep_of_translation_toward_something_behind_while_turning_on_the_spot():
+    """The reference turns on the spot; the robot sits 2 mm ahead of it, so the tracking controller
+    asks for a creep backward (under the 5 mm/s the monitor used to treat as "still") while the
+    back sensor sees something ~5 mm behind: no translation toward it, ever (the old code let
+    the creep through: 1.3 mm/s toward a person at contact)."""
+    clock = ManualClock()
+    run = _run(clock)
+    toward = []
+    for k in range(40):
+        now = clock.monotonic()
+        if k % 5 == 0:
+            run.feed_proximity(now, _ring(back=930))  # ~5 mm behind the back sensor, still
+        vl, vr = run.tick(RobotSample((2.0, 0.0, 0.0), (0.0, 0.0), now, wheels=(0.0, 0.0)), now)
+        toward.append(-0.5 * (vl + vr))  # translation backward: toward it
+        clock.advance(DT)
+    assert max(toward) <= 1e-9, toward
+    # with nothing behind the same controller does creep back (the test exercises the creep)
+    clock2 = ManualClock()
+    free = _run(clock2)
+    back = []
+    for _ in range(20):
+        now = clock2.monotonic()
+        vl, vr = free.tick(RobotSample((2.0, 0.0, 0.0), (0.0, 0.0), now, wheels=(0.0, 0.0)), now)
+        back.append(-0.5 * (vl + vr))
+        clock2.advance(DT)
+    assert max(back) > 0.1
+
+
+def test_a_stop_from_a_creep_ramps_the_turn_from_the_wheels_so_the_creep_ends_within_the_tick():
+    """A stop while the wheels creep backward (measured (1.1, -3.9) mm/s: -1.4 mm/s) and the last
+    command was a fast turn (91, -93): the new command is a turn on the spot within one tick's
+    acceleration of each wheel's speed, so the translation is gone by the next tick. (Ramping from
+    the last command, the wheels far from it, both accelerate alike and the creep goes on:
+    seed 37's at-fault contact.)"""
+    clock = ManualClock()
+    run = _run(clock, _line_ref())
+    run.tick(RobotSample((0.0, 0.0, 0.0), (0.0, 0.0), 0.0), 0.0)
+    run.last.wheels = (91.2, -93.4)
+    clock.set(DT)
+    # something ahead, ~3 mm from the front sensor: a stop (the reference drives forward)
+    run.feed_proximity(DT, _ring(front=970))
+    ml, mr = 1.1, -3.9
+    L = run.robot.wheel_distance_mm
+    vl, vr = run.tick(RobotSample((0.0, 0.0, 0.0), (0.5 * (ml + mr), (mr - ml) / L), DT, wheels=(ml, mr)), DT)
+    assert abs(vl + vr) < 1e-9
+    step = run.robot.max_accel_mm_s2 * DT
+    assert abs(vl - ml) <= step + 1e-9 and abs(vr - mr) <= step + 1e-9, (vl, vr)
+
+
+def _line_ref(length=2000.0):
+    return Reference([Line((0.0, 0.0), (length, 0.0))], cruise_speed_mm_s=200.0, start_point=(0.0, 0.0),
+                     heading=0.0)
+
+
+def _approach(run, clock, values, pose=(0.0, 0.0, 0.0), ticks=40):
+    """Tick a still robot while the IR ring reads ``values[k]`` every 5 ticks (10 Hz); returns
+    the commanded translations (mm/s), the robot's wheels following the command exactly."""
+    out = []
+    wheels = (0.0, 0.0)
+    L = run.robot.wheel_distance_mm
+    for k in range(ticks):
+        now = clock.monotonic()
+        if k % 5 == 0 and k // 5 < len(values):
+            run.feed_proximity(now, values[k // 5])
+        v, w = 0.5 * (wheels[0] + wheels[1]), (wheels[1] - wheels[0]) / L
+        vl, vr = run.tick(RobotSample(pose, (v, w), now, wheels=wheels), now)
+        out.append(0.5 * (vl + vr))
+        wheels = (vl, vr)
+        clock.advance(DT)
+    return out
+
+
+def _closing(sensor, start_mm=100.0, speed_mm_s=60.0, n=6):
+    """IR rings with a return on ``sensor`` (0..7) coming nearer at ``speed_mm_s`` from ``start_mm``."""
+    out = []
+    for k in range(n):
+        d = max(start_mm - speed_mm_s * 0.1 * k, 0.0)
+        ring = [0] * 8
+        ring[sensor] = int(round(1023.0 * (1.0 - d / 120.0) ** 2))
+        out.append(ring)
+    return out
+
+
+def test_a_still_robot_gets_out_of_the_way_of_something_walking_into_it():
+    """The robot waits (its reference paused by a stop) while a person walks at it at 60 mm/s:
+    from behind it drives forward, away; from ahead it backs away; the move never goes toward
+    the person. With both ways blocked it does not translate at all. (The old code stood still
+    and let them walk into it: 19 runs of the benchmark ended ``contact``.)"""
+    for sensor, sign in ((7, 1.0), (3, -1.0)):  # back, front
+        clock = ManualClock()
+        run = _run(clock, _line_ref())
+        run.waiting = True  # no path: the robot waits for the way to clear
+        vs = _approach(run, clock, _closing(sensor))
+        assert max(sign * v for v in vs) >= 60.0, (sensor, vs)
+        assert min(sign * v for v in vs) >= -1e-9, (sensor, vs)  # never toward it
+        assert getattr(run, "evasions", 0) >= 1
+    # a thing behind closing in, and something still right ahead: no way out, no translation
+    clock = ManualClock()
+    run = _run(clock, _line_ref())
+    run.waiting = True
+    rings = [[r[i] if i != 3 else 900 for i in range(8)] for r in _closing(7)]
+    vs = _approach(run, clock, rings)
+    assert max(abs(v) for v in vs) <= 1e-9, vs
+
+
+def test_seed_37_door_world_no_robot_at_fault_contact():
+    """bench/bench_dynamic.py seed 37 (a door world, 7 movers), the full pipeline offline, over the
+    first 20 s: the old code braked into a turn on the spot with a creep toward a mover walking
+    into it from behind (1.3 mm/s toward it at 16.7 s) after a first touch at 15.3 s."""
+    from bench.dynamic_worlds import make_case
+    from sim_robot.offline import FAULT_MM_S, OfflineConfig, run_offline
+
+    case = make_case(37)
+    res = run_offline(case.world, case.start, case.goal, "full", case.known,
+                      OfflineConfig(seed=37, max_time_s=20.0), record=False)
+    fault = [e for e in res.contact_events if e["robot_speed_toward_mm_s"] > FAULT_MM_S]
+    assert res.contacts == 0 and not fault, res.contact_events
+    assert res.contacts_total == 0, res.contact_events  # it also got out of the mover's way
+    assert math.isfinite(res.min_clearance_mm)

@@ -345,10 +345,11 @@ def test_a_stop_ends_the_translation_first_and_brakes_the_turn_symmetrically():
     vl, vr = run.tick(moving, 0.02)
     assert abs(vl + vr) < 1e-9 and abs(vr - 230.0) < 1e-9
     assert abs((vl - -200.0) - (vr - 260.0)) < 1e-9  # both wheels change alike
-    # once still, the turn changes by at most the acceleration limit per tick
+    # once still, the turn changes by at most the acceleration limit per tick from the wheels' own
+    # (not the last command's: wheels far from it would both accelerate alike, a creep going on)
     clock.set(0.04)
-    vl2, vr2 = run.tick(RobotSample((0.0, 0.0, 0.0), (0.0, 0.0), 0.04, wheels=(0.0, 0.0)), 0.04)
-    assert abs(vl2 + vr2) < 1e-9 and abs(vr2 - 230.0) <= run.robot.max_accel_mm_s2 * 0.02 + 1e-9
+    vl2, vr2 = run.tick(RobotSample((0.0, 0.0, 0.0), (0.0, 0.0), 0.04, wheels=(-20.0, 20.0)), 0.04)
+    assert abs(vl2 + vr2) < 1e-9 and abs(vr2 - 20.0) <= run.robot.max_accel_mm_s2 * 0.02 + 1e-9
 
 
 def test_something_closing_in_from_the_side_stops_the_translation():

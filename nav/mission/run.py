@@ -185,7 +185,7 @@ class MissionRun:
         compute_clock=time.perf_counter,
         near_sensed_mm: float = 100.0,
         near_sensed_speed_mm_s: float = 80.0,
-        evade_start_mm_s: float = 60.0,
+        evade_start_mm_s: float = 10.0,
         evade_speed_mm_s: float = 160.0,
         evade_back_speed_mm_s: float = 100.0,
         evade_max_mm: float = 300.0,
@@ -728,7 +728,7 @@ class MissionRun:
         spin = False  # a safety stop: no translation, the controller's turn on the spot goes on
         evade = None
         if self.safety is not None:
-            self.safety.advance(now, float(sample.velocity[0]))
+            self.safety.advance(now, float(sample.velocity[0]), float(sample.velocity[1]))
         if self.phase == "tracking":
             self._replan_step(now, pose)
             if self.safety is not None:

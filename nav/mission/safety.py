@@ -86,9 +86,11 @@ class SafetyMonitor:
         approach_min_mm_s: float = 30.0,
         approach_ttc_s: float = 0.6,
         evade_mm: float = 110.0,
-        evade_min_mm_s: float = 15.0,
+        evade_min_mm_s: float = 20.0,
         evade_ttc_s: float = 3.0,
         evade_window_s: float = 0.35,
+        evade_still_mm: float = 4.0,
+        evade_still_rad: float = 0.15,
         enabled: bool = True,
     ) -> None:
         for name, v in (("stop_mm", stop_mm), ("slow_mm", slow_mm), ("decel_mm_s2", decel_mm_s2)):
@@ -120,6 +122,8 @@ class SafetyMonitor:
         self.evade_min_mm_s = float(evade_min_mm_s)
         self.evade_ttc_s = float(evade_ttc_s)
         self.evade_window_s = float(evade_window_s)
+        self.evade_still_mm = float(evade_still_mm)
+        self.evade_still_rad = float(evade_still_rad)
         self.enabled = bool(enabled)
         self._ir: tuple[float, tuple] | None = None
         self._ir_prev: tuple[float, tuple] | None = None
@@ -127,6 +131,7 @@ class SafetyMonitor:
         # (stamp, values, odometry distance along the heading, signed)
         self._ir_hist: list[tuple[float, tuple, float]] = []
         self._odo_signed = 0.0
+        self._turned = 0.0  # heading change integrated (rad)
         self._us: tuple[float, tuple] | None = None
         # per ultrasonic sensor: (stamp, range mm, odometry distance at the stamp) of its last close echo
         self._near: list[tuple[float, float, float] | None] = [None] * len(US_BEARINGS_RAD)
@@ -141,7 +146,7 @@ class SafetyMonitor:
             if self._ir is None or stamp > self._ir[0]:
                 self._ir_prev = self._ir
                 self._ir = (float(stamp), tuple(values))
-                self._ir_hist.append((float(stamp), tuple(values), self._odo_signed))
+                self._ir_hist.append((float(stamp), tuple(values), self._odo_signed, self._turned))
                 while self._ir_hist and self._ir_hist[0][0] < stamp - self.evade_window_s - 1e-9:
                     self._ir_hist.pop(0)
             elif stamp == self._ir[0]:
@@ -157,38 +162,45 @@ class SafetyMonitor:
             if isinstance(r, (int, float)) and math.isfinite(r) and r <= self.near_memory_mm:
                 self._near[k] = (float(stamp), float(r), self._odo)
 
-    def advance(self, now: float, v_mm_s: float) -> None:
-        """The distance driven up to ``now`` at ``v_mm_s`` (mm/s along the heading, the robot's
-        measured translation when the caller has it) since the last call."""
+    def advance(self, now: float, v_mm_s: float, w_rad_s: float = 0.0) -> None:
+        """The motion up to ``now`` at ``v_mm_s`` (mm/s along the heading) and ``w_rad_s`` (the
+        robot's measured motion when the caller has it) since the last call."""
         if self._odo_t is not None and now > self._odo_t:
-            self._odo += abs(v_mm_s) * (now - self._odo_t)
-            self._odo_signed += v_mm_s * (now - self._odo_t)
+            dt = now - self._odo_t
+            self._odo += abs(v_mm_s) * dt
+            self._odo_signed += v_mm_s * dt
+            self._turned += w_rad_s * dt
         self._odo_t = now if self._odo_t is None else max(self._odo_t, now)
 
     def threats(self, now: float) -> list[tuple[float, float, float]]:
-        """Things moving toward the robot, seen by the IR ring: (bearing rad, distance mm from
-        the sensor, closing speed mm/s of the thing itself) for each sensor whose return came
-        nearer over the last ``evade_window_s`` (the oldest and newest reading in it, both with
-        a return) at ``evade_min_mm_s`` or more once the robot's own translation toward it is
-        taken out (the distance driven between the readings times the cosine of the bearing),
-        now within ``evade_mm`` and reaching the sensor within ``evade_ttc_s``. The robot still,
-        this is something walking into it."""
+        """Things walking into a still robot, seen by the IR ring: (bearing rad, distance mm from
+        the sensor, closing speed mm/s) for each sensor whose return came nearer over the last
+        ``evade_window_s`` (at least three readings, each with a return, none farther than the
+        one before) at ``evade_min_mm_s`` or more, now within ``evade_mm`` and reaching the
+        sensor within ``evade_ttc_s`` -- only while the robot itself stood still over the
+        window (under ``evade_still_mm`` of translation and ``evade_still_rad`` of turn: a
+        turning or driving robot sees a static wall's returns change as well)."""
         h = self._ir_hist
-        if not self.enabled or len(h) < 2 or now - h[-1][0] > self.stale_s:
+        if not self.enabled or len(h) < 3 or now - h[-1][0] > self.stale_s:
             return []
-        (t0, v0s, o0), (t1, v1s, o1) = h[0], h[-1]
+        t0, t1 = h[0][0], h[-1][0]
         dt = t1 - t0
         if not 0.0 < dt <= self.evade_window_s + 0.15:
             return []
+        if (abs(h[-1][2] - h[0][2]) > self.evade_still_mm or abs(h[-1][3] - h[0][3]) > self.evade_still_rad):
+            return []
         out = []
-        for v1, v0, b in zip(v1s, v0s, IR_BEARINGS_RAD):
-            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (v1, v0)):
+        for k, b in enumerate(IR_BEARINGS_RAD):
+            ds = []
+            for _, vals, _, _ in h:
+                v = vals[k]
+                if not isinstance(v, (int, float)) or not math.isfinite(v) or v < self.ir_min_value:
+                    break
+                ds.append(ir_distance_mm(v, self.ir_range_mm))
+            if len(ds) != len(h) or any(b1 > a1 + 0.5 for a1, b1 in zip(ds, ds[1:])):
                 continue
-            if v1 < self.ir_min_value or v0 < self.ir_min_value:
-                continue
-            d1 = ir_distance_mm(v1, self.ir_range_mm)
-            d0 = ir_distance_mm(v0, self.ir_range_mm)
-            c = (d0 - d1 - (o1 - o0) * math.cos(b)) / dt
+            d0, d1 = ds[0], ds[-1]
+            c = (d0 - d1) / dt
             if d1 <= self.evade_mm and c >= self.evade_min_mm_s and d1 <= c * self.evade_ttc_s:
                 out.append((b, d1, c))
         return out

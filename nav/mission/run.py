@@ -626,7 +626,9 @@ class MissionRun:
             if ev is None:
                 return None
         sgn = ev["sign"]
-        if any(math.cos(b) * sgn < 0.35 for b, _, _ in threats):
+        # going on while the thing is still near on the side the move leaves (the robot moves:
+        # ``threats`` no longer sees it closing in)
+        if any(math.cos(b) * sgn < 0.35 and d <= sm.evade_mm for b, d in sm.returns(now)):
             ev["seen"] = now
         speed = self._evade_speed(now, pose, sgn, ev["speed"], v_meas)
         done = (speed <= 0.0 or sm._odo - ev["odo"] >= self.evade_max_mm
@@ -644,7 +646,7 @@ class MissionRun:
         sm = self.safety
         assert sm is not None
         brake = max(abs(v_meas), speed)
-        verdict = sm.check(now, sgn * speed, 0.0, brake)
+        verdict = sm.check(now, sgn * speed, 0.0, brake, closing=False)
         if verdict.zone == "stop":
             return 0.0
         speed = min(speed, verdict.limit_mm_s, self._near_sensed_cap(now, sgn * speed, pose))

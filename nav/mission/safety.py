@@ -172,6 +172,13 @@ class SafetyMonitor:
             self._turned += w_rad_s * dt
         self._odo_t = now if self._odo_t is None else max(self._odo_t, now)
 
+    def returns(self, now: float) -> list[tuple[float, float]]:
+        """The newest IR reading's returns: (bearing rad, distance mm from the sensor)."""
+        if not self.enabled or self._ir is None or now - self._ir[0] > self.stale_s:
+            return []
+        return [(b, ir_distance_mm(v, self.ir_range_mm)) for v, b in zip(self._ir[1], IR_BEARINGS_RAD)
+                if isinstance(v, (int, float)) and math.isfinite(v) and v >= self.ir_min_value]
+
     def threats(self, now: float) -> list[tuple[float, float, float]]:
         """Things walking into a still robot, seen by the IR ring: (bearing rad, distance mm from
         the sensor, closing speed mm/s) for each sensor whose return came nearer over the last
@@ -206,12 +213,14 @@ class SafetyMonitor:
         return out
 
     # -- the verdict -------------------------------------------------------------------------------
-    def check(self, now: float, v_mm_s: float, w_rad_s: float, brake_speed_mm_s: float | None = None) -> SafetyVerdict:
+    def check(self, now: float, v_mm_s: float, w_rad_s: float, brake_speed_mm_s: float | None = None,
+              closing: bool = True) -> SafetyVerdict:
         """The verdict for driving at (``v_mm_s``, ``w_rad_s``) now (the commanded or reference
         velocity: the motion about to happen). ``brake_speed_mm_s``: the speed the braking
         distance is computed for (default ``|v_mm_s|``; the command's speed may be far from what
         the wheels can reach before the next tick: a tracking controller catching up asks for
-        more than the robot drives)."""
+        more than the robot drives). ``closing`` False: leave out the returns closing in from the
+        side (:meth:`approaching`; an evasion moves away from them)."""
         self.advance(now, v_mm_s)
         if not self.enabled or abs(v_mm_s) < self.moving_mm_s:
             self.last = FREE
@@ -249,7 +258,7 @@ class SafetyMonitor:
         # something closing in from ahead or the side (up to ~100 degrees off the motion: a mover
         # from the side is outside the swept corridor, but where it touches is not known and the
         # robot must be still when it arrives)
-        for b, d, c in self.approaching(now):
+        for b, d, c in (self.approaching(now) if closing else ()):
             if math.cos(b - base) > -0.2 and d < nearest:
                 nearest, who = 0.0, f"{_IR_NAMES[IR_BEARINGS_RAD.index(b)]} (closing in at {c:.0f} mm/s, {d:.0f} mm)"
         speed = abs(v_mm_s) if brake_speed_mm_s is None else min(abs(v_mm_s), abs(float(brake_speed_mm_s)))

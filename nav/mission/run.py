@@ -189,6 +189,7 @@ class MissionRun:
         evade_speed_mm_s: float = 160.0,
         evade_back_speed_mm_s: float = 100.0,
         evade_max_mm: float = 300.0,
+        evade_spin_mm_s: float | None = 10.0,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -250,6 +251,9 @@ class MissionRun:
         self.evade_min_s = 0.5
         self.evade_linger_s = 0.3
         self._evading: dict | None = None
+        #: the most a safety stop's turn on the spot turns (wheel speed, mm/s) with an IR return
+        #: within ``evade_mm``; None: no cap
+        self.evade_spin_mm_s: float | None = evade_spin_mm_s
         self.evasions = 0
         self.backing = False
         self.replans = 0
@@ -588,8 +592,9 @@ class MissionRun:
         wheel speeds (mm/s) of a straight move away from it, or None.
 
         Starts when the robot translates slower than ``evade_start_mm_s`` and the IR ring sees a
-        return closing in by itself (:meth:`SafetyMonitor.threats`): forward when it comes from
-        behind, backward when from ahead, from the side whichever way is free (forward first);
+        return closing in by itself (:meth:`SafetyMonitor.threats`): forward when it (and anything
+        else within ``evade_mm``) is behind or beside the robot, backward when ahead or beside
+        (forward first);
         only into a direction the safety layer finds free at the evasion speed (its stop zone
         with the braking distance, the slowdown cap, the cap near sensed obstacles), at
         ``evade_speed_mm_s`` (``evade_back_speed_mm_s`` reversing: only the IR ring sees back
@@ -607,14 +612,9 @@ class MissionRun:
             if not threats or abs(v_meas) > self.evade_start_mm_s or self.evade_max_mm <= 0.0:
                 return None
             b, d, c = max(threats, key=lambda t: t[2] / max(t[1], 1.0))
-            cb = math.cos(b)
-            if cb < -0.35:
-                signs = (1.0,)
-            elif cb > 0.35:
-                signs = (-1.0,)
-            else:
-                signs = (1.0, -1.0)
-            for sgn in signs:
+            for sgn in (1.0, -1.0):
+                if self._evade_toward_near(now, sgn):
+                    continue  # the move would translate toward something near (the threat or another)
                 top = self.evade_speed_mm_s if sgn > 0 else self.evade_back_speed_mm_s
                 speed = min(top, max(c + 60.0, self.evade_min_speed_mm_s))
                 speed = self._evade_speed(now, pose, sgn, speed, v_meas)
@@ -630,7 +630,7 @@ class MissionRun:
         # ``threats`` no longer sees it closing in)
         if any(math.cos(b) * sgn < 0.35 and d <= sm.evade_mm for b, d in sm.returns(now)):
             ev["seen"] = now
-        speed = self._evade_speed(now, pose, sgn, ev["speed"], v_meas)
+        speed = 0.0 if self._evade_toward_near(now, sgn) else self._evade_speed(now, pose, sgn, ev["speed"], v_meas)
         done = (speed <= 0.0 or sm._odo - ev["odo"] >= self.evade_max_mm
                 or (now - ev["since"] >= self.evade_min_s and now - ev["seen"] > self.evade_linger_s))
         if done:
@@ -639,6 +639,13 @@ class MissionRun:
             return None
         v = sgn * speed
         return v, v
+
+    def _evade_toward_near(self, now: float, sgn: float) -> bool:
+        """A straight move forward (``sgn`` 1) or back (-1) would have a component toward an IR
+        return within ``evade_mm`` (anything near must lie behind the move or beside it)."""
+        sm = self.safety
+        assert sm is not None
+        return any(sgn * math.cos(b) > 0.02 and d <= sm.evade_mm for b, d in sm.returns(now))
 
     def _evade_speed(self, now: float, pose, sgn: float, speed: float, v_meas: float) -> float:
         """The evasion's speed (mm/s) the safety layer allows straight ahead (``sgn`` 1) or back
@@ -756,7 +763,13 @@ class MissionRun:
         if spin or blocked:
             # a disk turning on the spot moves no rim point toward anything: the stop keeps the
             # controller's turn (none while waiting), both wheels changing alike
-            vl, vr = self._stop_turn(dt, 0.5 * (vr - vl) if spin else 0.0, wheels)
+            u = 0.5 * (vr - vl) if spin else 0.0
+            if u != 0.0 and self.safety is not None and self.evade_spin_mm_s is not None and any(
+                    d <= self.safety.evade_mm for _, d in self.safety.returns(now)):
+                # something near: turn slowly, so that the ring sees whether it walks at the robot
+                # (a turning ring sees a wall's returns change too: :meth:`SafetyMonitor.threats`)
+                u = max(-self.evade_spin_mm_s, min(self.evade_spin_mm_s, u))
+            vl, vr = self._stop_turn(dt, u, wheels)
         if blocked:
             if evade is not None:
                 vl, vr = evade  # out of the way of something walking into the robot

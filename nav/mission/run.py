@@ -491,9 +491,27 @@ class MissionRun:
                 break
         if not close:
             return False
+        if not self._map_allows(pose, -1.0):
+            return False
         if self.safety is not None:
             return self.safety.check(now, -self.standoff_speed_mm_s, 0.0).zone == "free"
         return True
+
+    def _map_allows(self, pose, sgn: float, look_mm: float = 60.0) -> bool:
+        """A straight move forward (``sgn`` 1) or back (-1) by ``look_mm`` keeps the robot's disk
+        20 mm off the known map's obstacles and bounds, or brings it no nearer (the sensors have
+        blind spots: a wall corner between the IR axes behind the robot)."""
+        world = self.world
+        if world is None or not hasattr(world, "point_clearance"):
+            return True
+        x, y, th = pose
+        try:
+            here, _ = world.point_clearance((x, y), self.robot.radius_mm)
+            there, _ = world.point_clearance((x + sgn * look_mm * math.cos(th), y + sgn * look_mm * math.sin(th)),
+                                             self.robot.radius_mm)
+        except Exception:  # noqa: BLE001 - a map that cannot answer: the sensors decide
+            return True
+        return there >= 20.0 or there >= here + 1.0
 
     def _govern(self, now: float, dt: float, pose) -> tuple[RefState, bool]:
         """The reference at this tick through the speed governor: the reference time runs at
@@ -641,11 +659,28 @@ class MissionRun:
         return v, v
 
     def _evade_toward_near(self, now: float, sgn: float) -> bool:
-        """A straight move forward (``sgn`` 1) or back (-1) would have a component toward an IR
-        return within ``evade_mm`` (anything near must lie behind the move or beside it)."""
+        """A straight move forward (``sgn`` 1) or back (-1) might translate toward an IR return
+        within ``evade_mm``: one ahead of the move, or one beside the robot (on a side sensor)
+        that its neighbour sensor toward the move sees at least as near as the one away from it
+        (it may be ahead of abeam: the ring's 45-degree axes do not say where it is between)."""
         sm = self.safety
         assert sm is not None
-        return any(sgn * math.cos(b) > 0.02 and d <= sm.evade_mm for b, d in sm.returns(now))
+        rets = sm.returns(now)
+        near = {b: d for b, d in rets}
+        for b, d in rets:
+            if d > sm.evade_mm:
+                continue
+            c = sgn * math.cos(b)
+            if c > 0.02:
+                return True
+            if c >= -0.02:  # beside: which side of abeam?
+                fwd = min((d2 for b2, d2 in near.items() if 0.6 < math.cos(b2 - b) < 0.99
+                           and sgn * math.cos(b2) > 0.02), default=math.inf)
+                back = min((d2 for b2, d2 in near.items() if 0.6 < math.cos(b2 - b) < 0.99
+                            and sgn * math.cos(b2) < -0.02), default=math.inf)
+                if fwd <= back:
+                    return True
+        return False
 
     def _evade_speed(self, now: float, pose, sgn: float, speed: float, v_meas: float) -> float:
         """The evasion's speed (mm/s) the safety layer allows straight ahead (``sgn`` 1) or back
@@ -653,6 +688,8 @@ class MissionRun:
         sm = self.safety
         assert sm is not None
         brake = max(abs(v_meas), speed)
+        if not self._map_allows(pose, sgn):
+            return 0.0
         verdict = sm.check(now, sgn * speed, 0.0, brake, closing=False)
         if verdict.zone == "stop":
             return 0.0

@@ -155,3 +155,34 @@ def test_seed_37_door_world_no_robot_at_fault_contact():
     assert res.contacts == 0 and not fault, res.contact_events
     # (the mover still walks into the robot while it turns on the spot at 15.3 s: not its fault)
     assert math.isfinite(res.min_clearance_mm)
+
+
+def test_a_thing_beside_the_robot_is_evaded_only_away_from_its_side_of_abeam():
+    """A person closing in on the right side sensor, seen nearer by the front-right sensor than
+    by the back-right one (ahead of abeam): the robot backs away, never forward (a forward move
+    would have a component toward it: the at-fault contact of seed 13 in a first version of
+    the evasion). Seen nearer by the back-right one: forward."""
+    for neighbour, sign in ((4, -1.0), (6, 1.0)):  # front-right: back away; back-right: forward
+        clock = ManualClock()
+        run = _run(clock, _line_ref())
+        run.waiting = True
+        rings = _closing(5)
+        for r, r2 in zip(rings, _closing(neighbour, start_mm=110.0)):
+            r[neighbour] = r2[neighbour]
+        vs = _approach(run, clock, rings)
+        assert max(sign * v for v in vs) >= 60.0, (neighbour, vs)
+        assert min(sign * v for v in vs) >= -1e-9, (neighbour, vs)
+
+
+def test_no_evasion_backward_into_a_known_wall_the_ring_does_not_see():
+    """Something walks at the robot from ahead; a wall of the known map is 10 mm behind it, where
+    the back IR sensors see nothing (a corner between their axes): it does not back into it."""
+    from nav.world import Bounds, Map, PolygonObstacle
+
+    wall = PolygonObstacle("wall", ((-200.0, -300.0), (-81.0, -300.0), (-81.0, 300.0), (-200.0, 300.0)))
+    known = Map.build([wall], Bounds(-1000.0, -1000.0, 3000.0, 1000.0))
+    clock = ManualClock()
+    run = _run(clock, _line_ref(), world=known)
+    run.waiting = True
+    vs = _approach(run, clock, _closing(3))
+    assert min(vs) >= -1e-9, vs

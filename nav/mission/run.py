@@ -606,21 +606,23 @@ class MissionRun:
         return vl, vr, False
 
     def _evade_step(self, now: float, pose, measured) -> tuple[float, float] | None:
-        """Get out of the way of something walking into a still (or slow, or turning) robot: the
-        wheel speeds (mm/s) of a straight move away from it, or None.
+        """Get out of the way of something walking into a still robot: the wheel speeds (mm/s)
+        of a straight move away from it, or None.
 
         Starts when the robot translates slower than ``evade_start_mm_s`` and the IR ring sees a
-        return closing in by itself (:meth:`SafetyMonitor.threats`): forward when it (and anything
-        else within ``evade_mm``) is behind or beside the robot, backward when ahead or beside
-        (forward first);
-        only into a direction the safety layer finds free at the evasion speed (its stop zone
-        with the braking distance, the slowdown cap, the cap near sensed obstacles), at
-        ``evade_speed_mm_s`` (``evade_back_speed_mm_s`` reversing: only the IR ring sees back
-        there) or the closing speed plus 60 mm/s if more. Goes on while the thing keeps closing
-        (and at least ``evade_min_s``), at most ``evade_max_mm`` of driving, and ends at once
-        when the way ahead of the move is no longer free. Then the mission plans again from
-        where the robot stands (the reference waited meanwhile). The drive never moves toward
-        the threat itself: only a move that opens the gap to it is chosen."""
+        return closing in by itself while the robot stood still (:meth:`SafetyMonitor.threats`).
+        The move is forward or back (forward first), never with a component toward any IR return
+        within ``evade_mm`` (:meth:`_evade_toward_near`: a return on a side sensor counts as
+        ahead of abeam unless its neighbour sensor away from the move sees it nearer), only into
+        a direction the safety layer finds free at the evasion speed (its stop zone with the
+        braking distance and the slowdown cap, without the closing-in rule; the cap near sensed
+        obstacles) and the known map allows (:meth:`_map_allows`), at the closing speed plus
+        60 mm/s, at least 80 mm/s, at most ``evade_speed_mm_s`` forward and
+        ``evade_back_speed_mm_s`` reversing (only the IR ring sees back there). It goes on
+        while the ring sees something within ``evade_mm`` on the side the move leaves (at least
+        0.5 s; ending 0.3 s after), at most ``evade_max_mm`` of driving, and ends at once when
+        the way is no longer free. Then the mission plans again from where the robot stands
+        (the reference waited meanwhile; the time counts in ``blocked_s``)."""
         sm = self.safety
         assert sm is not None
         v_meas = float(measured[0])

@@ -157,21 +157,22 @@ def test_seed_37_door_world_no_robot_at_fault_contact():
     assert math.isfinite(res.min_clearance_mm)
 
 
-def test_a_thing_beside_the_robot_is_evaded_only_away_from_its_side_of_abeam():
-    """A person closing in on the right side sensor, seen nearer by the front-right sensor than
-    by the back-right one (ahead of abeam): the robot backs away, never forward (a forward move
-    would have a component toward it: the at-fault contact of seed 13 in a first version of
-    the evasion). Seen nearer by the back-right one: forward."""
-    for neighbour, sign in ((4, -1.0), (6, 1.0)):  # front-right: back away; back-right: forward
-        clock = ManualClock()
-        run = _run(clock, _line_ref())
-        run.waiting = True
-        rings = _closing(5)
-        for r, r2 in zip(rings, _closing(neighbour, start_mm=110.0)):
-            r[neighbour] = r2[neighbour]
-        vs = _approach(run, clock, rings)
-        assert max(sign * v for v in vs) >= 60.0, (neighbour, vs)
-        assert min(sign * v for v in vs) >= -1e-9, (neighbour, vs)
+def test_a_thing_beside_the_robot_is_not_evaded_one_behind_it_is():
+    """A person closing in on the right side sensor: the ring's 45-degree axes do not say on which
+    side of abeam it is, and a move forward or back could have a component toward it (the
+    at-fault contacts of seeds 13 and 69 in first versions of the evasion, 3-4 mm/s toward it):
+    no translation. One closing in on the back-right sensor (within ~67 degrees of the back):
+    forward, away from it."""
+    clock = ManualClock()
+    run = _run(clock, _line_ref())
+    run.waiting = True
+    vs = _approach(run, clock, _closing(5))
+    assert max(abs(v) for v in vs) <= 1e-9, vs
+    clock = ManualClock()
+    run = _run(clock, _line_ref())
+    run.waiting = True
+    vs = _approach(run, clock, _closing(6))
+    assert max(vs) >= 60.0 and min(vs) >= -1e-9, vs
 
 
 def test_no_evasion_backward_into_a_known_wall_the_ring_does_not_see():

@@ -189,7 +189,7 @@ class MissionRun:
         evade_speed_mm_s: float = 160.0,
         evade_back_speed_mm_s: float = 100.0,
         evade_max_mm: float = 300.0,
-        evade_spin_mm_s: float | None = 10.0,
+        evade_spin_mm_s: float | None = None,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -673,6 +673,8 @@ class MissionRun:
             if d > sm.evade_mm:
                 continue
             c = sgn * math.cos(b)
+            if c > -0.5:
+                return True  # ahead or beside (a side sensor cannot tell which side of abeam)
             if c > 0.02:
                 return True
             if c >= -0.02:  # beside: which side of abeam?

@@ -189,7 +189,6 @@ class MissionRun:
         evade_speed_mm_s: float = 160.0,
         evade_back_speed_mm_s: float = 100.0,
         evade_max_mm: float = 300.0,
-        evade_spin_mm_s: float | None = None,
     ) -> None:
         self.mission_id = mission_id
         self.reference = reference
@@ -251,9 +250,6 @@ class MissionRun:
         self.evade_min_s = 0.5
         self.evade_linger_s = 0.3
         self._evading: dict | None = None
-        #: the most a safety stop's turn on the spot turns (wheel speed, mm/s) with an IR return
-        #: within ``evade_mm``; None: no cap
-        self.evade_spin_mm_s: float | None = evade_spin_mm_s
         self.evasions = 0
         self.backing = False
         self.replans = 0
@@ -611,9 +607,8 @@ class MissionRun:
 
         Starts when the robot translates slower than ``evade_start_mm_s`` and the IR ring sees a
         return closing in by itself while the robot stood still (:meth:`SafetyMonitor.threats`).
-        The move is forward or back (forward first), never with a component toward any IR return
-        within ``evade_mm`` (:meth:`_evade_toward_near`: a return on a side sensor counts as
-        ahead of abeam unless its neighbour sensor away from the move sees it nearer), only into
+        The move is forward or back (forward first), with every IR return within ``evade_mm``
+        behind it (:meth:`_evade_toward_near`: never a component toward anything near), only into
         a direction the safety layer finds free at the evasion speed (its stop zone with the
         braking distance and the slowdown cap, without the closing-in rule; the cap near sensed
         obstacles) and the known map allows (:meth:`_map_allows`), at the closing speed plus
@@ -662,28 +657,17 @@ class MissionRun:
 
     def _evade_toward_near(self, now: float, sgn: float) -> bool:
         """A straight move forward (``sgn`` 1) or back (-1) might translate toward an IR return
-        within ``evade_mm``: one ahead of the move, or one beside the robot (on a side sensor)
-        that its neighbour sensor toward the move sees at least as near as the one away from it
-        (it may be ahead of abeam: the ring's 45-degree axes do not say where it is between)."""
+        within ``evade_mm``: anything near must be behind the move, on a sensor more than 120
+        degrees off its direction (seen there, it is within ~67 degrees of straight behind: the
+        move has no component toward it). A return on a side sensor (90 degrees) blocks both
+        ways: the ring's 45-degree axes do not say on which side of abeam it is."""
         sm = self.safety
         assert sm is not None
-        rets = sm.returns(now)
-        near = {b: d for b, d in rets}
-        for b, d in rets:
+        for b, d in sm.returns(now):
             if d > sm.evade_mm:
                 continue
-            c = sgn * math.cos(b)
-            if c > -0.5:
-                return True  # ahead or beside (a side sensor cannot tell which side of abeam)
-            if c > 0.02:
-                return True
-            if c >= -0.02:  # beside: which side of abeam?
-                fwd = min((d2 for b2, d2 in near.items() if 0.6 < math.cos(b2 - b) < 0.99
-                           and sgn * math.cos(b2) > 0.02), default=math.inf)
-                back = min((d2 for b2, d2 in near.items() if 0.6 < math.cos(b2 - b) < 0.99
-                            and sgn * math.cos(b2) < -0.02), default=math.inf)
-                if fwd <= back:
-                    return True
+            if sgn * math.cos(b) > -0.5:
+                return True  # ahead or beside
         return False
 
     def _evade_speed(self, now: float, pose, sgn: float, speed: float, v_meas: float) -> float:
@@ -804,13 +788,7 @@ class MissionRun:
         if spin or blocked:
             # a disk turning on the spot moves no rim point toward anything: the stop keeps the
             # controller's turn (none while waiting), both wheels changing alike
-            u = 0.5 * (vr - vl) if spin else 0.0
-            if u != 0.0 and self.safety is not None and self.evade_spin_mm_s is not None and any(
-                    d <= self.safety.evade_mm for _, d in self.safety.returns(now)):
-                # something near: turn slowly, so that the ring sees whether it walks at the robot
-                # (a turning ring sees a wall's returns change too: :meth:`SafetyMonitor.threats`)
-                u = max(-self.evade_spin_mm_s, min(self.evade_spin_mm_s, u))
-            vl, vr = self._stop_turn(dt, u, wheels)
+            vl, vr = self._stop_turn(dt, 0.5 * (vr - vl) if spin else 0.0, wheels)
         if blocked:
             if evade is not None:
                 vl, vr = evade  # out of the way of something walking into the robot

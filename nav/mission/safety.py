@@ -91,6 +91,7 @@ class SafetyMonitor:
         evade_window_s: float = 0.35,
         evade_still_mm: float = 4.0,
         evade_still_rad: float = 0.15,
+        arc_check_mm: float = 60.0,
         enabled: bool = True,
     ) -> None:
         for name, v in (("stop_mm", stop_mm), ("slow_mm", slow_mm), ("decel_mm_s2", decel_mm_s2)):
@@ -124,6 +125,7 @@ class SafetyMonitor:
         self.evade_window_s = float(evade_window_s)
         self.evade_still_mm = float(evade_still_mm)
         self.evade_still_rad = float(evade_still_rad)
+        self.arc_check_mm = float(arc_check_mm)
         self.enabled = bool(enabled)
         self._ir: tuple[float, tuple] | None = None
         self._ir_prev: tuple[float, tuple] | None = None
@@ -255,6 +257,19 @@ class SafetyMonitor:
                 gap = self._turned_gap(R + d, cone, base, turn, v_mm_s)
                 if gap < nearest:
                     nearest, who = gap, _US_NAMES[k]
+        # a return close beside the robot: the corridor (a straight band, turned at most 20 degrees)
+        # misses what a turning rim sweeps into; follow the arc of (v, w) over the braking time
+        if self._ir is not None and now - self._ir[0] <= self.stale_s:
+            T = min(0.8, abs(v_mm_s) / self.decel + 0.25)
+            for k, (val, b) in enumerate(zip(self._ir[1], IR_BEARINGS_RAD)):
+                if not isinstance(val, (int, float)) or not math.isfinite(val) or val < self.ir_min_value:
+                    continue
+                d = ir_distance_mm(val, self.ir_range_mm)
+                if d > self.arc_check_mm:
+                    continue
+                t_hit = self._arc_hit(R + d, b, v_mm_s, w_rad_s, T)
+                if t_hit is not None and abs(v_mm_s) * t_hit < nearest:
+                    nearest, who = abs(v_mm_s) * t_hit, f"{_IR_NAMES[k]} (swept by the turn)"
         # something closing in from ahead or the side (up to ~100 degrees off the motion: a mover
         # from the side is outside the swept corridor, but where it touches is not known and the
         # robot must be still when it arrives)
@@ -274,6 +289,25 @@ class SafetyMonitor:
         else:
             self.last = SafetyVerdict(math.inf, "free", nearest)
         return self.last
+
+    def _arc_hit(self, rho: float, b: float, v: float, w: float, horizon_s: float) -> float | None:
+        """When (s) the rim of the robot driving the arc (``v`` mm/s, ``w`` rad/s) from here comes
+        within 3 mm of a still point ``rho`` mm from the centre at bearing ``b``; None: not within
+        ``horizon_s`` (or the gap only grows at first: it is behind the motion)."""
+        R = self.robot.radius_mm
+        px, py = rho * math.cos(b), rho * math.sin(b)
+        g0 = math.hypot(px, py) - R
+        n = 12
+        for i in range(1, n + 1):
+            t = horizon_s * i / n
+            if abs(w) < 1e-6:
+                cx, cy = v * t, 0.0
+            else:
+                cx, cy = v / w * math.sin(w * t), v / w * (1.0 - math.cos(w * t))
+            g = math.hypot(px - cx, py - cy) - R
+            if g <= min(3.0, g0):
+                return t
+        return None
 
     def creep_check(self, now: float, v_mm_s: float, w_rad_s: float = 0.0) -> SafetyVerdict:
         """The verdict for a creep of translation (``0 < |v_mm_s| < moving_mm_s``, which

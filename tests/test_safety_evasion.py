@@ -187,3 +187,17 @@ def test_no_evasion_backward_into_a_known_wall_the_ring_does_not_see():
     run.waiting = True
     vs = _approach(run, clock, _closing(3))
     assert min(vs) >= -1e-9, vs
+
+
+def test_a_rim_turning_into_something_close_beside_the_robot_is_stopped():
+    """Driving forward while turning right, with something a few millimetres off the right
+    sensor (or 45 mm off the front-right one): the straight corridor (turned at most 20 degrees)
+    saw nothing in the way, but the rim sweeps into it along the arc (seed 34 after the evasion
+    changed its run: 17 mm/s into a mover standing beside the robot). Turning left, away: free."""
+    for sensor, value, v, w in ((5, 950, 100.0, -2.0), (4, 400, 150.0, -1.6)):
+        sm = SafetyMonitor(corridor_margin_mm=5.0)  # the bench's margin (10 mm) gives 5 mm
+        ring = [0] * 8
+        ring[sensor] = value
+        sm.add_proximity(0.0, ring)
+        assert sm.check(0.0, v, w).zone == "stop", (sensor, value)
+        assert sm.check(0.0, v, -w).zone != "stop", (sensor, value)

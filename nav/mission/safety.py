@@ -92,7 +92,6 @@ class SafetyMonitor:
         evade_still_mm: float = 4.0,
         evade_still_rad: float = 0.15,
         arc_check_mm: float = 60.0,
-        touch_mm: float = 10.0,
         enabled: bool = True,
     ) -> None:
         for name, v in (("stop_mm", stop_mm), ("slow_mm", slow_mm), ("decel_mm_s2", decel_mm_s2)):
@@ -127,7 +126,6 @@ class SafetyMonitor:
         self.evade_still_mm = float(evade_still_mm)
         self.evade_still_rad = float(evade_still_rad)
         self.arc_check_mm = float(arc_check_mm)
-        self.touch_mm = float(touch_mm)
         self.enabled = bool(enabled)
         self._ir: tuple[float, tuple] | None = None
         self._ir_prev: tuple[float, tuple] | None = None
@@ -272,19 +270,6 @@ class SafetyMonitor:
                 t_hit = self._arc_hit(R + d, b, v_mm_s, w_rad_s, T)
                 if t_hit is not None and abs(v_mm_s) * t_hit < nearest:
                     nearest, who = abs(v_mm_s) * t_hit, f"{_IR_NAMES[k]} (swept by the turn)"
-        # a return a few millimetres off a sensor facing the motion or beside it that came nearer
-        # since the last reading: the rim is sliding into something (a wall met at a shallow
-        # angle: its nearest point lies between the ring's axes)
-        if self._ir is not None and self._ir_prev is not None and now - self._ir[0] <= self.stale_s:
-            for k, (v1, v0, b) in enumerate(zip(self._ir[1], self._ir_prev[1], IR_BEARINGS_RAD)):
-                if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (v1, v0)):
-                    continue
-                if v1 < self.ir_min_value or math.cos(b - base) < -0.2:
-                    continue
-                d1 = ir_distance_mm(v1, self.ir_range_mm)
-                d0 = ir_distance_mm(v0, self.ir_range_mm) if v0 >= self.ir_min_value else self.ir_range_mm
-                if d1 <= self.touch_mm and d0 - d1 >= 0.5 and 0.0 < nearest:
-                    nearest, who = 0.0, f"{_IR_NAMES[k]} (touching close, {d1:.0f} mm and nearer)"
         # something closing in from ahead or the side (up to ~100 degrees off the motion: a mover
         # from the side is outside the swept corridor, but where it touches is not known and the
         # robot must be still when it arrives)

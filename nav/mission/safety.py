@@ -85,6 +85,13 @@ class SafetyMonitor:
         approach_mm: float = 90.0,
         approach_min_mm_s: float = 30.0,
         approach_ttc_s: float = 0.6,
+        evade_mm: float = 110.0,
+        evade_min_mm_s: float = 20.0,
+        evade_ttc_s: float = 3.0,
+        evade_window_s: float = 0.35,
+        evade_still_mm: float = 4.0,
+        evade_still_rad: float = 0.15,
+        arc_check_mm: float = 60.0,
         enabled: bool = True,
     ) -> None:
         for name, v in (("stop_mm", stop_mm), ("slow_mm", slow_mm), ("decel_mm_s2", decel_mm_s2)):
@@ -112,9 +119,21 @@ class SafetyMonitor:
         self.approach_mm = float(approach_mm)
         self.approach_min_mm_s = float(approach_min_mm_s)
         self.approach_ttc_s = float(approach_ttc_s)
+        self.evade_mm = float(evade_mm)
+        self.evade_min_mm_s = float(evade_min_mm_s)
+        self.evade_ttc_s = float(evade_ttc_s)
+        self.evade_window_s = float(evade_window_s)
+        self.evade_still_mm = float(evade_still_mm)
+        self.evade_still_rad = float(evade_still_rad)
+        self.arc_check_mm = float(arc_check_mm)
         self.enabled = bool(enabled)
         self._ir: tuple[float, tuple] | None = None
         self._ir_prev: tuple[float, tuple] | None = None
+        # the IR readings of the last ``evade_window_s`` with the distance driven at each (mm):
+        # (stamp, values, odometry distance along the heading, signed)
+        self._ir_hist: list[tuple[float, tuple, float]] = []
+        self._odo_signed = 0.0
+        self._turned = 0.0  # heading change integrated (rad)
         self._us: tuple[float, tuple] | None = None
         # per ultrasonic sensor: (stamp, range mm, odometry distance at the stamp) of its last close echo
         self._near: list[tuple[float, float, float] | None] = [None] * len(US_BEARINGS_RAD)
@@ -129,6 +148,9 @@ class SafetyMonitor:
             if self._ir is None or stamp > self._ir[0]:
                 self._ir_prev = self._ir
                 self._ir = (float(stamp), tuple(values))
+                self._ir_hist.append((float(stamp), tuple(values), self._odo_signed, self._turned))
+                while self._ir_hist and self._ir_hist[0][0] < stamp - self.evade_window_s - 1e-9:
+                    self._ir_hist.pop(0)
             elif stamp == self._ir[0]:
                 self._ir = (float(stamp), tuple(values))
 
@@ -142,16 +164,66 @@ class SafetyMonitor:
             if isinstance(r, (int, float)) and math.isfinite(r) and r <= self.near_memory_mm:
                 self._near[k] = (float(stamp), float(r), self._odo)
 
+    def advance(self, now: float, v_mm_s: float, w_rad_s: float = 0.0) -> None:
+        """The motion up to ``now`` at ``v_mm_s`` (mm/s along the heading) and ``w_rad_s`` (the
+        robot's measured motion when the caller has it) since the last call."""
+        if self._odo_t is not None and now > self._odo_t:
+            dt = now - self._odo_t
+            self._odo += abs(v_mm_s) * dt
+            self._odo_signed += v_mm_s * dt
+            self._turned += w_rad_s * dt
+        self._odo_t = now if self._odo_t is None else max(self._odo_t, now)
+
+    def returns(self, now: float) -> list[tuple[float, float]]:
+        """The newest IR reading's returns: (bearing rad, distance mm from the sensor)."""
+        if not self.enabled or self._ir is None or now - self._ir[0] > self.stale_s:
+            return []
+        return [(b, ir_distance_mm(v, self.ir_range_mm)) for v, b in zip(self._ir[1], IR_BEARINGS_RAD)
+                if isinstance(v, (int, float)) and math.isfinite(v) and v >= self.ir_min_value]
+
+    def threats(self, now: float) -> list[tuple[float, float, float]]:
+        """Things walking into a still robot, seen by the IR ring: (bearing rad, distance mm from
+        the sensor, closing speed mm/s) for each sensor whose return came nearer over the last
+        ``evade_window_s`` (at least three readings, each with a return, none farther than the
+        one before) at ``evade_min_mm_s`` or more, now within ``evade_mm`` and reaching the
+        sensor within ``evade_ttc_s`` -- only while the robot itself stood still over the
+        window (under ``evade_still_mm`` of translation and ``evade_still_rad`` of turn: a
+        turning or driving robot sees a static wall's returns change as well)."""
+        h = self._ir_hist
+        if not self.enabled or len(h) < 3 or now - h[-1][0] > self.stale_s:
+            return []
+        t0, t1 = h[0][0], h[-1][0]
+        dt = t1 - t0
+        if not 0.0 < dt <= self.evade_window_s + 0.15:
+            return []
+        if (abs(h[-1][2] - h[0][2]) > self.evade_still_mm or abs(h[-1][3] - h[0][3]) > self.evade_still_rad):
+            return []
+        out = []
+        for k, b in enumerate(IR_BEARINGS_RAD):
+            ds = []
+            for _, vals, _, _ in h:
+                v = vals[k]
+                if not isinstance(v, (int, float)) or not math.isfinite(v) or v < self.ir_min_value:
+                    break
+                ds.append(ir_distance_mm(v, self.ir_range_mm))
+            if len(ds) != len(h) or any(b1 > a1 + 0.5 for a1, b1 in zip(ds, ds[1:])):
+                continue
+            d0, d1 = ds[0], ds[-1]
+            c = (d0 - d1) / dt
+            if d1 <= self.evade_mm and c >= self.evade_min_mm_s and d1 <= c * self.evade_ttc_s:
+                out.append((b, d1, c))
+        return out
+
     # -- the verdict -------------------------------------------------------------------------------
-    def check(self, now: float, v_mm_s: float, w_rad_s: float, brake_speed_mm_s: float | None = None) -> SafetyVerdict:
+    def check(self, now: float, v_mm_s: float, w_rad_s: float, brake_speed_mm_s: float | None = None,
+              closing: bool = True) -> SafetyVerdict:
         """The verdict for driving at (``v_mm_s``, ``w_rad_s``) now (the commanded or reference
         velocity: the motion about to happen). ``brake_speed_mm_s``: the speed the braking
         distance is computed for (default ``|v_mm_s|``; the command's speed may be far from what
         the wheels can reach before the next tick: a tracking controller catching up asks for
-        more than the robot drives)."""
-        if self._odo_t is not None and now > self._odo_t:
-            self._odo += abs(v_mm_s) * (now - self._odo_t)
-        self._odo_t = now
+        more than the robot drives). ``closing`` False: leave out the returns closing in from the
+        side (:meth:`approaching`; an evasion moves away from them)."""
+        self.advance(now, v_mm_s)
         if not self.enabled or abs(v_mm_s) < self.moving_mm_s:
             self.last = FREE
             return FREE
@@ -185,10 +257,23 @@ class SafetyMonitor:
                 gap = self._turned_gap(R + d, cone, base, turn, v_mm_s)
                 if gap < nearest:
                     nearest, who = gap, _US_NAMES[k]
+        # a return close beside the robot: the corridor (a straight band, turned at most 20 degrees)
+        # misses what a turning rim sweeps into; follow the arc of (v, w) over the braking time
+        if self._ir is not None and now - self._ir[0] <= self.stale_s:
+            T = min(0.8, abs(v_mm_s) / self.decel + 0.25)
+            for k, (val, b) in enumerate(zip(self._ir[1], IR_BEARINGS_RAD)):
+                if not isinstance(val, (int, float)) or not math.isfinite(val) or val < self.ir_min_value:
+                    continue
+                d = ir_distance_mm(val, self.ir_range_mm)
+                if d > self.arc_check_mm:
+                    continue
+                t_hit = self._arc_hit(R + d, b, v_mm_s, w_rad_s, T)
+                if t_hit is not None and abs(v_mm_s) * t_hit < nearest:
+                    nearest, who = abs(v_mm_s) * t_hit, f"{_IR_NAMES[k]} (swept by the turn)"
         # something closing in from ahead or the side (up to ~100 degrees off the motion: a mover
         # from the side is outside the swept corridor, but where it touches is not known and the
         # robot must be still when it arrives)
-        for b, d, c in self.approaching(now):
+        for b, d, c in (self.approaching(now) if closing else ()):
             if math.cos(b - base) > -0.2 and d < nearest:
                 nearest, who = 0.0, f"{_IR_NAMES[IR_BEARINGS_RAD.index(b)]} (closing in at {c:.0f} mm/s, {d:.0f} mm)"
         speed = abs(v_mm_s) if brake_speed_mm_s is None else min(abs(v_mm_s), abs(float(brake_speed_mm_s)))
@@ -204,6 +289,36 @@ class SafetyMonitor:
         else:
             self.last = SafetyVerdict(math.inf, "free", nearest)
         return self.last
+
+    def _arc_hit(self, rho: float, b: float, v: float, w: float, horizon_s: float) -> float | None:
+        """When (s) the rim of the robot driving the arc (``v`` mm/s, ``w`` rad/s) from here comes
+        within 3 mm of a still point ``rho`` mm from the centre at bearing ``b``; None: not within
+        ``horizon_s`` (or the gap only grows at first: it is behind the motion)."""
+        R = self.robot.radius_mm
+        px, py = rho * math.cos(b), rho * math.sin(b)
+        g0 = math.hypot(px, py) - R
+        n = 12
+        for i in range(1, n + 1):
+            t = horizon_s * i / n
+            if abs(w) < 1e-6:
+                cx, cy = v * t, 0.0
+            else:
+                cx, cy = v / w * math.sin(w * t), v / w * (1.0 - math.cos(w * t))
+            g = math.hypot(px - cx, py - cy) - R
+            if g <= min(3.0, g0):
+                return t
+        return None
+
+    def creep_check(self, now: float, v_mm_s: float, w_rad_s: float = 0.0) -> SafetyVerdict:
+        """The verdict for a creep of translation (``0 < |v_mm_s| < moving_mm_s``, which
+        :meth:`check` treats as still): checked as the motion at ``moving_mm_s`` in its direction,
+        at rest (no braking distance): ``stop`` when a return lies in the stop zone that way."""
+        if not self.enabled or v_mm_s == 0.0:
+            return FREE
+        last, stops = self.last, self.stops
+        verdict = self.check(now, math.copysign(max(abs(v_mm_s), self.moving_mm_s), v_mm_s), w_rad_s, 0.0)
+        self.last, self.stops = last, stops
+        return verdict
 
     def approaching(self, now: float) -> list[tuple[float, float, float]]:
         """The IR returns closing in on the robot: (bearing rad, distance mm from the sensor,

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from nav.clock import ManualClock
 from nav.mission import MissionRun, RobotSample, SafetyMonitor, mission_controller
 from nav.segments import Line
@@ -201,3 +203,51 @@ def test_a_rim_turning_into_something_close_beside_the_robot_is_stopped():
         sm.add_proximity(0.0, ring)
         assert sm.check(0.0, v, w).zone == "stop", (sensor, value)
         assert sm.check(0.0, v, -w).zone != "stop", (sensor, value)
+
+
+def _front_right(mm: float) -> list[int]:
+    """The 8 IR values with the front-right sensor (-45 degrees) seeing something ``mm`` from it
+    (the simulator's model, docs/khepera-iv.md: 1023 (1 - d/120)^2)."""
+    vals = [0] * 8
+    vals[4] = int(round(1023 * (1.0 - mm / 120.0) ** 2))
+    return vals
+
+
+def test_a_return_that_falls_between_two_ir_axes_is_remembered_and_still_stops_the_robot():
+    """The ring's axes are 45 degrees apart: a box corner seen by the front-right sensor leaves
+    its beam when the robot turns 15 degrees left, and no axis sees it then (bench seed 112: the
+    robot drove into such a corner at 46 mm/s). The monitor keeps the return where it was, moved
+    by the robot's own motion, so driving ahead toward it is still a stop (the old code, with
+    only the newest reading, said free)."""
+    sm = SafetyMonitor()
+    sm.advance(0.0, 0.0, 0.0)
+    sm.add_proximity(0.0, _front_right(10.0))
+    sm.advance(0.1, 0.0, math.radians(150.0))  # 0.1 s turning on the spot: +15 degrees
+    sm.add_proximity(0.1, [0] * 8)  # the corner now at -60 degrees: on no axis
+    assert sm.returns(0.1) == []
+    (b, d), = sm.remembered(0.1)
+    assert math.degrees(b) == pytest.approx(-60.0, abs=0.5) and d == pytest.approx(10.0, abs=1.0)
+    verdict = sm.check(0.1, 100.0, 0.0)
+    assert verdict.zone == "stop" and "remembered" in (verdict.reason or "")
+    # backing away from it is free
+    assert sm.check(0.1, -100.0, 0.0).zone != "stop"
+
+
+def test_a_remembered_return_is_forgotten_when_an_axis_sees_through_where_it_was():
+    """A return that an IR axis now passes through (within 12 degrees of it, the axis seeing
+    nothing there) moved away: forgotten, so it does not hold the robot (and after ``memory_s``
+    every remembered return is forgotten)."""
+    sm = SafetyMonitor()
+    sm.advance(0.0, 0.0, 0.0)
+    sm.add_proximity(0.0, _front_right(10.0))
+    sm.advance(0.1, 0.0, math.radians(50.0))  # +5 degrees: still nearly on the front-right axis
+    sm.add_proximity(0.1, [0] * 8)  # which sees nothing there now
+    assert sm.remembered(0.1) == [] and sm.check(0.1, 100.0, 0.0).zone != "stop"
+    sm2 = SafetyMonitor()
+    sm2.advance(0.0, 0.0, 0.0)
+    sm2.add_proximity(0.0, _front_right(10.0))
+    sm2.advance(0.1, 0.0, math.radians(150.0))
+    sm2.add_proximity(0.1, [0] * 8)
+    sm2.advance(0.1 + sm2.memory_s + 0.05, 0.0, 0.0)
+    sm2.add_proximity(0.1 + sm2.memory_s + 0.05, [0] * 8)
+    assert sm2.remembered(0.1 + sm2.memory_s + 0.05) == []

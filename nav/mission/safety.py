@@ -2,7 +2,9 @@
 :class:`SafetyMonitor`.
 
 It looks only at the freshest raw sensor readings (the 8 IR ring values, the 5 ultrasonic
-ranges), never at the perception's obstacles or the path: whatever the planner believes, a
+ranges) and at its own short memory of IR returns (the last ``memory_s``, moved by the robot's
+measured motion: a corner between two of the ring's axes was seen by one of them on the way),
+never at the perception's obstacles or the path: whatever the planner believes, a
 return inside the **stop zone** in the direction of motion stops the robot, one inside the
 **slowdown zone** caps its speed. A return counts when it lies in the corridor the robot's
 circular footprint sweeps along the motion direction (half width radius + ``corridor_margin_mm``,
@@ -92,6 +94,8 @@ class SafetyMonitor:
         evade_still_mm: float = 4.0,
         evade_still_rad: float = 0.15,
         arc_check_mm: float = 60.0,
+        memory_s: float = 1.0,
+        memory_clear_rad: float = math.radians(12.0),
         enabled: bool = True,
     ) -> None:
         for name, v in (("stop_mm", stop_mm), ("slow_mm", slow_mm), ("decel_mm_s2", decel_mm_s2)):
@@ -126,7 +130,15 @@ class SafetyMonitor:
         self.evade_still_mm = float(evade_still_mm)
         self.evade_still_rad = float(evade_still_rad)
         self.arc_check_mm = float(arc_check_mm)
+        self.memory_s = float(memory_s)
+        self.memory_clear_rad = float(memory_clear_rad)
         self.enabled = bool(enabled)
+        # the IR returns of the last ``memory_s``, placed in a local frame that the motion
+        # integrated by :meth:`advance` moves the robot in: (stamp, x mm, y mm); the ring's 8 axes
+        # are 45 degrees apart, so a box corner or a wall met at a shallow angle passes between
+        # two of them, seen on one axis as the robot came and no longer when it is nearest
+        self._mem: list[tuple[float, float, float]] = []
+        self._lx = self._ly = self._lth = 0.0
         self._ir: tuple[float, tuple] | None = None
         self._ir_prev: tuple[float, tuple] | None = None
         # the IR readings of the last ``evade_window_s`` with the distance driven at each (mm):
@@ -148,6 +160,7 @@ class SafetyMonitor:
             if self._ir is None or stamp > self._ir[0]:
                 self._ir_prev = self._ir
                 self._ir = (float(stamp), tuple(values))
+                self._remember(float(stamp), values)
                 self._ir_hist.append((float(stamp), tuple(values), self._odo_signed, self._turned))
                 while self._ir_hist and self._ir_hist[0][0] < stamp - self.evade_window_s - 1e-9:
                     self._ir_hist.pop(0)
@@ -172,7 +185,64 @@ class SafetyMonitor:
             self._odo += abs(v_mm_s) * dt
             self._odo_signed += v_mm_s * dt
             self._turned += w_rad_s * dt
+            mid = self._lth + 0.5 * w_rad_s * dt
+            self._lx += v_mm_s * dt * math.cos(mid)
+            self._ly += v_mm_s * dt * math.sin(mid)
+            self._lth += w_rad_s * dt
         self._odo_t = now if self._odo_t is None else max(self._odo_t, now)
+
+    def _remember(self, stamp: float, values) -> None:
+        """Keep this reading's returns as points in the local frame; forget the remembered ones
+        older than ``memory_s`` and those an axis of this reading now sees through (within
+        ``memory_clear_rad`` of it, its return farther or none: the thing moved away)."""
+        R = self.robot.radius_mm
+        c, s_ = math.cos(self._lth), math.sin(self._lth)
+        seen = []
+        for val, b in zip(values, IR_BEARINGS_RAD):
+            ok = isinstance(val, (int, float)) and math.isfinite(val) and val >= self.ir_min_value
+            seen.append(ir_distance_mm(val, self.ir_range_mm) if ok else math.inf)
+        kept = []
+        for t, x, y in self._mem:
+            if t < stamp - self.memory_s:
+                continue
+            rho, b = self._local(x, y)
+            d = rho - R
+            cleared = False
+            for k, bk in enumerate(IR_BEARINGS_RAD):
+                off = abs(math.atan2(math.sin(b - bk), math.cos(b - bk)))
+                if off <= self.memory_clear_rad and d < self.ir_range_mm and seen[k] > d + 10.0:
+                    cleared = True
+                    break
+            if not cleared:
+                kept.append((t, x, y))
+        for d, b in zip(seen, IR_BEARINGS_RAD):
+            if math.isfinite(d):
+                rho = R + d
+                px, py = rho * math.cos(b), rho * math.sin(b)
+                kept.append((stamp, self._lx + c * px - s_ * py, self._ly + s_ * px + c * py))
+        self._mem = kept[-64:]
+
+    def _local(self, x: float, y: float) -> tuple[float, float]:
+        """A remembered point seen from the robot now: (distance from the centre mm, bearing rad)."""
+        dx, dy = x - self._lx, y - self._ly
+        c, s_ = math.cos(self._lth), math.sin(self._lth)
+        rx, ry = c * dx + s_ * dy, -s_ * dx + c * dy
+        return math.hypot(rx, ry), math.atan2(ry, rx)
+
+    def remembered(self, now: float) -> list[tuple[float, float]]:
+        """The remembered IR returns of earlier readings (not the newest one's): (bearing rad,
+        distance mm from the rim) as seen from the robot now, within the IR range."""
+        if not self.enabled or self._ir is None:
+            return []
+        newest, R = self._ir[0], self.robot.radius_mm
+        out = []
+        for t, x, y in self._mem:
+            if t >= newest or now - t > self.memory_s:
+                continue
+            rho, b = self._local(x, y)
+            if rho - R <= self.ir_range_mm:
+                out.append((b, max(rho - R, 0.0)))
+        return out
 
     def returns(self, now: float) -> list[tuple[float, float]]:
         """The newest IR reading's returns: (bearing rad, distance mm from the sensor)."""
@@ -242,6 +312,11 @@ class SafetyMonitor:
                 gap = self._turned_gap(R + ir_distance_mm(val, self.ir_range_mm), (b,), base, turn, v_mm_s)
                 if gap < nearest:
                     nearest, who = gap, _IR_NAMES[k]
+        kept = self.remembered(now)
+        for b, d in kept:
+            gap = self._turned_gap(R + d, (b,), base, turn, v_mm_s)
+            if gap < nearest:
+                nearest, who = gap, "IR (remembered return)"
         if v_mm_s > 0:
             us = self._us if self._us is not None and now - self._us[0] <= self.stale_s else None
             for k, b in enumerate(US_BEARINGS_RAD):
@@ -270,6 +345,12 @@ class SafetyMonitor:
                 t_hit = self._arc_hit(R + d, b, v_mm_s, w_rad_s, T)
                 if t_hit is not None and abs(v_mm_s) * t_hit < nearest:
                     nearest, who = abs(v_mm_s) * t_hit, f"{_IR_NAMES[k]} (swept by the turn)"
+            for b, d in kept:
+                if d > self.arc_check_mm:
+                    continue
+                t_hit = self._arc_hit(R + d, b, v_mm_s, w_rad_s, T)
+                if t_hit is not None and abs(v_mm_s) * t_hit < nearest:
+                    nearest, who = abs(v_mm_s) * t_hit, "IR (remembered return, swept by the turn)"
         # something closing in from ahead or the side (up to ~100 degrees off the motion: a mover
         # from the side is outside the swept corridor, but where it touches is not known and the
         # robot must be still when it arrives)

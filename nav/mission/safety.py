@@ -139,6 +139,8 @@ class SafetyMonitor:
         # two of them, seen on one axis as the robot came and no longer when it is nearest
         self._mem: list[tuple[float, float, float]] = []
         self._lx = self._ly = self._lth = 0.0
+        #: :meth:`remembered`'s answer for (now, local pose), reset when the memory changes
+        self._mem_seen: tuple | None = None
         self._ir: tuple[float, tuple] | None = None
         self._ir_prev: tuple[float, tuple] | None = None
         # the IR readings of the last ``evade_window_s`` with the distance driven at each (mm):
@@ -197,10 +199,7 @@ class SafetyMonitor:
         ``memory_clear_rad`` of it, its return farther or none: the thing moved away)."""
         R = self.robot.radius_mm
         c, s_ = math.cos(self._lth), math.sin(self._lth)
-        seen = []
-        for val, b in zip(values, IR_BEARINGS_RAD):
-            ok = isinstance(val, (int, float)) and math.isfinite(val) and val >= self.ir_min_value
-            seen.append(ir_distance_mm(val, self.ir_range_mm) if ok else math.inf)
+        seen = [math.inf if (d := self._ir_mm(val)) is None else d for val in values]
         kept = []
         for t, x, y in self._mem:
             if t < stamp - self.memory_s:
@@ -221,6 +220,7 @@ class SafetyMonitor:
                 px, py = rho * math.cos(b), rho * math.sin(b)
                 kept.append((stamp, self._lx + c * px - s_ * py, self._ly + s_ * px + c * py))
         self._mem = kept[-64:]
+        self._mem_seen = None
 
     def _local(self, x: float, y: float) -> tuple[float, float]:
         """A remembered point seen from the robot now: (distance from the centre mm, bearing rad)."""
@@ -234,6 +234,9 @@ class SafetyMonitor:
         distance mm from the rim) as seen from the robot now, within the IR range."""
         if not self.enabled or self._ir is None:
             return []
+        key = (now, self._lx, self._ly, self._lth)
+        if self._mem_seen is not None and self._mem_seen[0] == key:
+            return self._mem_seen[1]  # the tick's several checks see the same points
         newest, R = self._ir[0], self.robot.radius_mm
         out = []
         for t, x, y in self._mem:
@@ -242,14 +245,21 @@ class SafetyMonitor:
             rho, b = self._local(x, y)
             if rho - R <= self.ir_range_mm:
                 out.append((b, max(rho - R, 0.0)))
+        self._mem_seen = (key, out)
         return out
+
+    def _ir_mm(self, value) -> float | None:
+        """One IR value's return: its distance from the sensor (mm), None when there is none (a
+        value below ``ir_min_value``, or not a finite number)."""
+        if isinstance(value, (int, float)) and math.isfinite(value) and value >= self.ir_min_value:
+            return ir_distance_mm(value, self.ir_range_mm)
+        return None
 
     def returns(self, now: float) -> list[tuple[float, float]]:
         """The newest IR reading's returns: (bearing rad, distance mm from the sensor)."""
         if not self.enabled or self._ir is None or now - self._ir[0] > self.stale_s:
             return []
-        return [(b, ir_distance_mm(v, self.ir_range_mm)) for v, b in zip(self._ir[1], IR_BEARINGS_RAD)
-                if isinstance(v, (int, float)) and math.isfinite(v) and v >= self.ir_min_value]
+        return [(b, d) for v, b in zip(self._ir[1], IR_BEARINGS_RAD) if (d := self._ir_mm(v)) is not None]
 
     def threats(self, now: float) -> list[tuple[float, float, float]]:
         """Things walking into a still robot, seen by the IR ring: (bearing rad, distance mm from
@@ -272,10 +282,10 @@ class SafetyMonitor:
         for k, b in enumerate(IR_BEARINGS_RAD):
             ds = []
             for _, vals, _, _ in h:
-                v = vals[k]
-                if not isinstance(v, (int, float)) or not math.isfinite(v) or v < self.ir_min_value:
+                d = self._ir_mm(vals[k])
+                if d is None:
                     break
-                ds.append(ir_distance_mm(v, self.ir_range_mm))
+                ds.append(d)
             if len(ds) != len(h) or any(b1 > a1 + 0.5 for a1, b1 in zip(ds, ds[1:])):
                 continue
             d0, d1 = ds[0], ds[-1]
@@ -305,18 +315,15 @@ class SafetyMonitor:
         base = math.pi if v_mm_s < 0 else 0.0
         nearest, who = math.inf, None
         R = self.robot.radius_mm
-        if self._ir is not None and now - self._ir[0] <= self.stale_s:
-            for k, (val, b) in enumerate(zip(self._ir[1], IR_BEARINGS_RAD)):
-                if not isinstance(val, (int, float)) or not math.isfinite(val) or val < self.ir_min_value:
-                    continue
-                gap = self._turned_gap(R + ir_distance_mm(val, self.ir_range_mm), (b,), base, turn, v_mm_s)
-                if gap < nearest:
-                    nearest, who = gap, _IR_NAMES[k]
-        kept = self.remembered(now)
-        for b, d in kept:
+        # the IR returns: the newest reading's (when fresh), then the remembered ones
+        ir_fresh = self._ir is not None and now - self._ir[0] <= self.stale_s
+        ir_points = [(b, d, _IR_NAMES[k]) for k, (val, b) in enumerate(zip(self._ir[1], IR_BEARINGS_RAD))
+                     if (d := self._ir_mm(val)) is not None] if ir_fresh else []
+        ir_points += [(b, d, "IR (remembered return)") for b, d in self.remembered(now)]
+        for b, d, name in ir_points:
             gap = self._turned_gap(R + d, (b,), base, turn, v_mm_s)
             if gap < nearest:
-                nearest, who = gap, "IR (remembered return)"
+                nearest, who = gap, name
         if v_mm_s > 0:
             us = self._us if self._us is not None and now - self._us[0] <= self.stale_s else None
             for k, b in enumerate(US_BEARINGS_RAD):
@@ -334,23 +341,14 @@ class SafetyMonitor:
                     nearest, who = gap, _US_NAMES[k]
         # a return close beside the robot: the corridor (a straight band, turned at most 20 degrees)
         # misses what a turning rim sweeps into; follow the arc of (v, w) over the braking time
-        if self._ir is not None and now - self._ir[0] <= self.stale_s:
+        if ir_fresh:
             T = min(0.8, abs(v_mm_s) / self.decel + 0.25)
-            for k, (val, b) in enumerate(zip(self._ir[1], IR_BEARINGS_RAD)):
-                if not isinstance(val, (int, float)) or not math.isfinite(val) or val < self.ir_min_value:
-                    continue
-                d = ir_distance_mm(val, self.ir_range_mm)
+            for b, d, name in ir_points:
                 if d > self.arc_check_mm:
                     continue
                 t_hit = self._arc_hit(R + d, b, v_mm_s, w_rad_s, T)
                 if t_hit is not None and abs(v_mm_s) * t_hit < nearest:
-                    nearest, who = abs(v_mm_s) * t_hit, f"{_IR_NAMES[k]} (swept by the turn)"
-            for b, d in kept:
-                if d > self.arc_check_mm:
-                    continue
-                t_hit = self._arc_hit(R + d, b, v_mm_s, w_rad_s, T)
-                if t_hit is not None and abs(v_mm_s) * t_hit < nearest:
-                    nearest, who = abs(v_mm_s) * t_hit, "IR (remembered return, swept by the turn)"
+                    nearest, who = abs(v_mm_s) * t_hit, f"{name} (swept by the turn)"
         # something closing in from ahead or the side (up to ~100 degrees off the motion: a mover
         # from the side is outside the swept corridor, but where it touches is not known and the
         # robot must be still when it arrives)
@@ -414,12 +412,9 @@ class SafetyMonitor:
             return []
         out = []
         for v1, v0, b in zip(cur[1], prev[1], IR_BEARINGS_RAD):
-            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (v1, v0)):
+            d1, d0 = self._ir_mm(v1), self._ir_mm(v0)
+            if d1 is None or d0 is None:
                 continue
-            if v1 < self.ir_min_value or v0 < self.ir_min_value:
-                continue
-            d1 = ir_distance_mm(v1, self.ir_range_mm)
-            d0 = ir_distance_mm(v0, self.ir_range_mm)
             c = (d0 - d1) / dt
             if d1 <= self.approach_mm and c >= self.approach_min_mm_s and d1 <= c * self.approach_ttc_s:
                 out.append((b, d1, c))
